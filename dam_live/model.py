@@ -1,0 +1,421 @@
+"""The DAM model and its file format.
+
+A model file is JSON, human-readable and versioned. Format version 1::
+
+    {
+      "format": "dam_live.model",
+      "version": 1,
+      "channels": ["JawOpen", "MouthClose", ...],        # C control signals
+      "classes": ["sil", "AA", "AE", ...],               # K phoneme classes
+      "order": 3,                                         # polynomial order M
+      "coefficients": [[[...C], ...M+1], ...K],           # a[k][m][c]
+      "sigma": [...K] or [[...C], ...K],                  # span of each class
+      "sigma_after": null | same shape as sigma,          # carry-over span (optional)
+      "output_form": "sum" | "normalised",
+      "truncation": 3.0,                                  # K_trunc, in spans
+      "duration_cap": 0.3,                                # seconds
+      "epsilon": 1e-4,                                    # normalised form only
+      "lead": 0.0,                                        # seconds the face leads the audio
+      "rest_pose": [...C],
+      "fallbacks": {"ZH": "SH", ...},                     # phonemes without a class
+      "mean_durations": {"AA": 0.11, ...},                # seconds, for text timing
+      "metadata": {...}                                   # free: data, date, scores
+    }
+
+The math (``../shared/reference/models.md``), for a phoneme instance j of
+class k with start s, end e, duration d = e - s and centre mu = (s + e) / 2
+- lead::
+
+    u      = (t - mu) / d                                  normalised time
+    A(u)   = sum_m a[k, m, :] * u**m                       the animeme
+    D(t)   = exp(-(t - mu)**2 / (2 * (sigma[k] * dspan)**2)),  dspan = min(d, duration_cap)
+    sum:        w(t) = rest + sum_j D_j(t) A_j(u_j)
+    normalised: w(t) = rest + sum_j D_j(t) A_j(u_j) / (epsilon + sum_j D_j(t))
+
+In the normalised form epsilon also anchors the output to the rest pose
+where the dominances thin out (before the first phoneme of an utterance,
+after the last); a tiny epsilon holds the nearest animeme until its
+truncation instead.
+
+``sigma_after`` (when given) is used for t > mu, ``sigma`` for t <= mu: the
+anticipation and carry-over spans. An instance only counts where
+``|t - mu| <= truncation * sigma * dspan``. The duration cap keeps a long
+pause from spreading its influence over seconds; the normalised time u
+still uses the real duration.
+
+Animemes are offsets from the rest pose in both forms, so a model with all
+coefficients zero holds the rest pose.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal, Mapping, Sequence
+
+import numpy as np
+
+from .errors import ModelError
+from .phonemes import PHONEMES, SILENCE, VOWELS, canonical, phoneme_to_oculus
+from .errors import PhonemeError
+
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "OUTPUT_FORMS",
+    "DEFAULT_MEAN_DURATION",
+    "DamModel",
+    "load_model",
+    "load_default_model",
+    "default_model_path",
+    "default_fallbacks",
+]
+
+FORMAT_NAME = "dam_live.model"
+FORMAT_VERSION = 1
+OUTPUT_FORMS = ("sum", "normalised")
+#: Duration used for a phoneme with no mean duration in the model (seconds).
+DEFAULT_MEAN_DURATION = 0.08
+_DEFAULT_MODEL_FILE = "default.json"
+
+OutputForm = Literal["sum", "normalised"]
+
+
+@dataclass(frozen=True, eq=False)
+class DamModel:
+    """A trained (or hand-set) Dominated Animeme Model.
+
+    Construct through the keyword constructor or :meth:`from_dict` /
+    :func:`load_model`; both validate every field and raise ModelError naming
+    the field. Arrays are stored read-only.
+
+    Attributes
+    ----------
+    channels : tuple of str, C names
+    classes : tuple of str, K canonical phonemes that own an animeme
+    order : int, the polynomial order M
+    coefficients : np.ndarray [shape=(K, M+1, C)]
+    sigma : np.ndarray [shape=(K,) or (K, C), positive]
+        Span of each class as a multiple of the (capped) duration.
+    sigma_after : np.ndarray or None, same shape as sigma
+        Carry-over span; ``None`` means symmetric (= sigma).
+    output_form : {"sum", "normalised"}
+    truncation : float, spans beyond which an instance is ignored
+    duration_cap : float, seconds, cap on the duration used for spans
+    epsilon : float, stabiliser of the normalised form
+    lead : float, seconds the mouth leads the audio (shifts every centre earlier)
+    rest_pose : np.ndarray [shape=(C,)]
+    fallbacks : dict, canonical phoneme -> class used for it
+    mean_durations : dict, canonical phoneme -> seconds
+    metadata : dict, free-form (training data, date, scores)
+    """
+
+    channels: tuple[str, ...]
+    classes: tuple[str, ...]
+    order: int
+    coefficients: np.ndarray
+    sigma: np.ndarray
+    output_form: OutputForm = "sum"
+    truncation: float = 3.0
+    duration_cap: float = 0.3
+    epsilon: float = 1e-4
+    lead: float = 0.0
+    rest_pose: np.ndarray | None = None
+    sigma_after: np.ndarray | None = None
+    fallbacks: Mapping[str, str] = field(default_factory=dict)
+    mean_durations: Mapping[str, float] = field(default_factory=dict)
+    metadata: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    # -- derived views used by the evaluators -----------------------------
+    @property
+    def n_channels(self) -> int:
+        return len(self.channels)
+
+    @property
+    def n_classes(self) -> int:
+        return len(self.classes)
+
+    @property
+    def per_channel_sigma(self) -> bool:
+        return self.sigma.ndim == 2
+
+    def span_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(sigma_before, sigma_after), each [shape=(K, C)], float64 C-contiguous."""
+        before = self.sigma if self.sigma.ndim == 2 else np.repeat(self.sigma[:, None], self.n_channels, 1)
+        after_src = self.sigma if self.sigma_after is None else self.sigma_after
+        after = after_src if after_src.ndim == 2 else np.repeat(after_src[:, None], self.n_channels, 1)
+        return np.array(before, np.float64, order="C"), np.array(after, np.float64, order="C")  # writable copies
+
+    def max_span(self) -> float:
+        """Largest sigma (before or after) over classes and channels."""
+        before, after = self.span_arrays()
+        return float(max(before.max(), after.max()))
+
+    def reach(self) -> float:
+        """Seconds before its centre an instance can influence frames, at most:
+        ``truncation * max_sigma * duration_cap``."""
+        return self.truncation * self.max_span() * self.duration_cap
+
+    def phoneme_class_table(self) -> np.ndarray:
+        """int32 [shape=(len(PHONEMES),)]: class index for every canonical phoneme."""
+        return self._class_table.copy()
+
+    def class_of(self, phoneme: str) -> int:
+        """Class index for a (canonical or alias) phoneme, through the fallbacks."""
+        try:
+            return int(self._class_table[_PHONEME_INDEX[canonical(phoneme)]])
+        except PhonemeError as error:
+            raise ModelError(str(error)) from None
+
+    def mean_duration(self, phoneme: str) -> float:
+        """Mean duration of *phoneme* in seconds (the model's, else its class's, else a default)."""
+        phoneme = canonical(phoneme)
+        if phoneme in self.mean_durations:
+            return float(self.mean_durations[phoneme])
+        cls = self.classes[self.class_of(phoneme)]
+        return float(self.mean_durations.get(cls, DEFAULT_MEAN_DURATION))
+
+    # -- (de)serialisation -----------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "channels": list(self.channels),
+            "classes": list(self.classes),
+            "order": self.order,
+            "coefficients": self.coefficients.tolist(),
+            "sigma": self.sigma.tolist(),
+            "sigma_after": None if self.sigma_after is None else self.sigma_after.tolist(),
+            "output_form": self.output_form,
+            "truncation": self.truncation,
+            "duration_cap": self.duration_cap,
+            "epsilon": self.epsilon,
+            "lead": self.lead,
+            "rest_pose": self.rest_pose.tolist(),
+            "fallbacks": dict(self.fallbacks),
+            "mean_durations": dict(self.mean_durations),
+            "metadata": dict(self.metadata),
+        }
+
+    def to_json(self) -> str:
+        # json writes floats with repr(), so loading gives back the same bits.
+        return json.dumps(self.to_dict(), indent=1) + "\n"
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_json(), encoding="utf-8")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "DamModel":
+        if not isinstance(data, Mapping):
+            raise ModelError(f"model: expected a JSON object, got {type(data).__name__}")
+        if data.get("format") != FORMAT_NAME:
+            raise ModelError(f"format: expected {FORMAT_NAME!r}, got {data.get('format')!r}")
+        version = data.get("version")
+        if version != FORMAT_VERSION:
+            raise ModelError(
+                f"version: this dam_live reads model format {FORMAT_VERSION}, the file is {version!r}"
+            )
+        known = {f for f in cls.__dataclass_fields__} | {"format", "version"}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ModelError(f"{unknown[0]}: unknown field (known: {', '.join(sorted(known))})")
+        required = ("channels", "classes", "order", "coefficients", "sigma", "rest_pose")
+        for name in required:
+            if name not in data:
+                raise ModelError(f"{name}: missing (required fields: {', '.join(required)})")
+        kwargs = {k: v for k, v in data.items() if k not in ("format", "version")}
+        return cls(**kwargs)
+
+    def replace(self, **changes: Any) -> "DamModel":
+        """A copy with some fields changed (validated again)."""
+        fields = {name: getattr(self, name) for name in self.__dataclass_fields__}
+        fields.update(changes)
+        return DamModel(**fields)
+
+
+_PHONEME_INDEX = {p: i for i, p in enumerate(PHONEMES)}
+
+
+def _array(name: str, value: Any, shape: tuple[int, ...] | None = None, *, positive: bool = False) -> np.ndarray:
+    try:
+        array = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ModelError(f"{name}: expected numbers, got {str(value)[:60]}") from None
+    if shape is not None and array.shape != shape:
+        raise ModelError(f"{name}: expected shape {shape}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ModelError(f"{name}: contains NaN or infinite values")
+    if positive and not np.all(array > 0):
+        raise ModelError(f"{name}: all values must be > 0 (smallest is {array.min()!r})")
+    array.setflags(write=False)
+    return array
+
+
+def _number(name: str, value: Any, *, minimum: float = 0.0) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ModelError(f"{name}: expected a number, got {value!r}")
+    if not math.isfinite(value) or value <= minimum:
+        raise ModelError(f"{name}: must be finite and > {minimum}, got {value!r}")
+    return float(value)
+
+
+def _validate(model: DamModel) -> None:
+    put = lambda name, value: object.__setattr__(model, name, value)  # noqa: E731 (frozen dataclass)
+
+    channels = model.channels
+    if isinstance(channels, str) or not isinstance(channels, Sequence) or not channels:
+        raise ModelError("channels: expected a non-empty list of names")
+    if not all(isinstance(c, str) and c for c in channels):
+        raise ModelError("channels: every name must be a non-empty string")
+    if len(set(channels)) != len(channels):
+        raise ModelError("channels: names must be unique")
+    put("channels", tuple(channels))
+    C = len(channels)
+
+    classes = model.classes
+    if isinstance(classes, str) or not isinstance(classes, Sequence) or not classes:
+        raise ModelError("classes: expected a non-empty list of phonemes")
+    try:
+        canon = tuple(canonical(k) for k in classes)
+    except PhonemeError as error:
+        raise ModelError(f"classes: {error}") from None
+    if len(set(canon)) != len(canon):
+        raise ModelError("classes: phoneme classes must be unique")
+    put("classes", canon)
+    K = len(canon)
+
+    order = model.order
+    if isinstance(order, bool) or not isinstance(order, int) or not 0 <= order <= 12:
+        raise ModelError(f"order: expected an integer 0-12, got {order!r}")
+
+    put("coefficients", _array("coefficients", model.coefficients, (K, order + 1, C)))
+    sigma = _array("sigma", model.sigma, positive=True)
+    if sigma.shape not in ((K,), (K, C)):
+        raise ModelError(f"sigma: expected shape ({K},) or ({K}, {C}), got {sigma.shape}")
+    put("sigma", sigma)
+    if model.sigma_after is not None:
+        put("sigma_after", _array("sigma_after", model.sigma_after, sigma.shape, positive=True))
+
+    if model.output_form not in OUTPUT_FORMS:
+        raise ModelError(f"output_form: expected one of {OUTPUT_FORMS}, got {model.output_form!r}")
+    put("truncation", _number("truncation", model.truncation))
+    put("duration_cap", _number("duration_cap", model.duration_cap))
+    put("epsilon", _number("epsilon", model.epsilon))
+    if isinstance(model.lead, bool) or not isinstance(model.lead, (int, float)) or not math.isfinite(model.lead):
+        raise ModelError(f"lead: expected a finite number of seconds, got {model.lead!r}")
+    if abs(model.lead) > 0.5:
+        raise ModelError(f"lead: {model.lead!r} s is implausible; expected |lead| <= 0.5 s")
+    put("lead", float(model.lead))
+    rest = np.zeros(C) if model.rest_pose is None else model.rest_pose
+    put("rest_pose", _array("rest_pose", rest, (C,)))
+
+    if not isinstance(model.fallbacks, Mapping):
+        raise ModelError("fallbacks: expected an object mapping phonemes to classes")
+    fallbacks: dict[str, str] = {}
+    for phoneme, target in model.fallbacks.items():
+        try:
+            key, value = canonical(phoneme), canonical(target)
+        except PhonemeError as error:
+            raise ModelError(f"fallbacks: {error}") from None
+        if value not in canon:
+            raise ModelError(f"fallbacks: {phoneme!r} falls back to {target!r}, which is not a class")
+        fallbacks[key] = value
+    table = np.empty(len(PHONEMES), dtype=np.int32)
+    for i, phoneme in enumerate(PHONEMES):
+        if phoneme in canon:
+            table[i] = canon.index(phoneme)
+        elif phoneme in fallbacks:
+            table[i] = canon.index(fallbacks[phoneme])
+        else:
+            raise ModelError(
+                f"fallbacks: phoneme {phoneme!r} has no class and no fallback "
+                f"(default_fallbacks(classes) builds a complete set)"
+            )
+    table.setflags(write=False)
+    put("fallbacks", fallbacks)
+    object.__setattr__(model, "_class_table", table)
+
+    if not isinstance(model.mean_durations, Mapping):
+        raise ModelError("mean_durations: expected an object mapping phonemes to seconds")
+    durations = {}
+    for phoneme, seconds in model.mean_durations.items():
+        try:
+            key = canonical(phoneme)
+        except PhonemeError as error:
+            raise ModelError(f"mean_durations: {error}") from None
+        durations[key] = _number(f"mean_durations.{phoneme}", seconds)
+    put("mean_durations", durations)
+    if not isinstance(model.metadata, Mapping):
+        raise ModelError("metadata: expected an object")
+    put("metadata", dict(model.metadata))
+
+
+def default_fallbacks(classes: Sequence[str]) -> dict[str, str]:
+    """Fallback classes for every canonical phoneme not in *classes*.
+
+    A missing phoneme takes a class with the same Oculus viseme (ZH -> SH or
+    JH, NG -> N, ...), a missing vowel the nearest listed vowel by viseme or
+    else AH, and anything else silence.
+    """
+    present = [canonical(k) for k in classes]
+    result: dict[str, str] = {}
+    for phoneme in PHONEMES:
+        if phoneme in present:
+            continue
+        viseme = phoneme_to_oculus(phoneme)
+        same = [k for k in present if phoneme_to_oculus(k) == viseme]
+        if same:
+            result[phoneme] = same[0]
+        elif phoneme in VOWELS and "AH" in present:
+            result[phoneme] = "AH"
+        elif SILENCE in present:
+            result[phoneme] = SILENCE
+        else:
+            result[phoneme] = present[0]
+    return result
+
+
+def load_model(path: str | Path) -> DamModel:
+    """Load and validate a model file.
+
+    Raises
+    ------
+    ModelError
+        Naming the file, the field and the problem.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as error:
+        raise ModelError(f"{path}: cannot read model file ({error.strerror})") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ModelError(f"{path}: not valid JSON (line {error.lineno}: {error.msg})") from None
+    try:
+        return DamModel.from_dict(data)
+    except ModelError as error:
+        raise ModelError(f"{path}: {error}") from None
+    except TypeError as error:
+        raise ModelError(f"{path}: {error}") from None
+
+
+def default_model_path() -> Path:
+    """Path of the model embedded in the package."""
+    return Path(str(resources.files("dam_live.models").joinpath(_DEFAULT_MODEL_FILE)))
+
+
+_DEFAULT_CACHE: list[DamModel] = []
+
+
+def load_default_model() -> DamModel:
+    """The embedded default model (loaded once per process)."""
+    if not _DEFAULT_CACHE:
+        _DEFAULT_CACHE.append(load_model(default_model_path()))
+    return _DEFAULT_CACHE[0]

@@ -1,0 +1,63 @@
+"""Plain NumPy DAM evaluator: the oracle the numba kernels are tested against.
+
+Slow and simple on purpose: every frame against every instance, no
+sliding window, no early exits. Use :func:`dam_live.synth.synthesize` for
+real work.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .model import DamModel
+from .timeline import Instances
+
+__all__ = ["evaluate_reference", "fade_weight"]
+
+
+def fade_weight(t: np.ndarray, fade_start: np.ndarray, fade_length: float) -> np.ndarray:
+    """Interrupt fade of an animeme: 1 before *fade_start*, a smoothstep to 0
+    over *fade_length* seconds, 0 after. Broadcasts."""
+    if fade_length <= 0:
+        return np.where(t <= fade_start, 1.0, 0.0)
+    with np.errstate(invalid="ignore"):
+        x = np.clip((t - fade_start) / fade_length, 0.0, 1.0)
+    x = np.where(np.isfinite(fade_start), x, 0.0)
+    return 1.0 - x * x * (3.0 - 2.0 * x)
+
+
+def evaluate_reference(
+    model: DamModel, instances: Instances, times: np.ndarray, *, fade_length: float = 0.0
+) -> np.ndarray:
+    """Evaluate the model at *times*.
+
+    Parameters
+    ----------
+    model : DamModel
+    instances : Instances
+        Phoneme instances (class, centre, duration, span duration, fade start).
+    times : np.ndarray [shape=(T,), seconds]
+    fade_length : float
+        Seconds of the interrupt fade (only matters for faded instances).
+
+    Returns
+    -------
+    np.ndarray [shape=(T, C)]
+    """
+    t = np.asarray(times, dtype=np.float64)[:, None, None]  # (T, 1, 1)
+    cls = instances.cls
+    mu = instances.mu[None, :, None]  # (1, N, 1)
+    dt = t - mu  # (T, N, 1)
+    before, after = model.span_arrays()  # (K, C)
+    span = np.where(dt <= 0, before[cls][None], after[cls][None]) * instances.dspan[None, :, None]
+    inside = np.abs(dt) <= model.truncation * span
+    dominance = np.where(inside, np.exp(-(dt**2) / (2.0 * span**2)), 0.0)  # (T, N, C)
+    u = dt / instances.dur[None, :, None]
+    coefficients = model.coefficients[cls]  # (N, M+1, C)
+    powers = u[..., None] ** np.arange(model.order + 1)  # (T, N, 1, M+1)
+    animeme = np.einsum("tnxm,nmc->tnc", powers, coefficients)
+    fade = fade_weight(t, instances.fade[None, :, None], fade_length)
+    numerator = (fade * dominance * animeme).sum(axis=1)
+    if model.output_form == "normalised":
+        return model.rest_pose + numerator / (model.epsilon + dominance.sum(axis=1))
+    return model.rest_pose + numerator

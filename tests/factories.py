@@ -1,0 +1,62 @@
+"""Random models and phoneme sequences for tests (seeded by the caller's rng)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dam_live.events import PhonemeEvent
+from dam_live.model import DamModel, default_fallbacks
+from dam_live.phonemes import PHONEMES
+
+
+def random_model(
+    rng: np.random.Generator,
+    *,
+    n_classes: int = 12,
+    order: int = 3,
+    n_channels: int = 5,
+    output_form: str = "sum",
+    per_channel: bool = False,
+    asymmetric: bool = False,
+    lead: float = 0.0,
+    truncation: float = 3.0,
+) -> DamModel:
+    classes = ["sil", *rng.choice(PHONEMES[1:], size=n_classes - 1, replace=False).tolist()]
+    shape = (n_classes, n_channels) if per_channel else (n_classes,)
+    return DamModel(
+        channels=tuple(f"ch{c}" for c in range(n_channels)),
+        classes=tuple(classes),
+        order=order,
+        coefficients=rng.normal(0.0, 0.3, (n_classes, order + 1, n_channels)),
+        sigma=rng.uniform(0.2, 1.2, shape),
+        sigma_after=rng.uniform(0.2, 1.2, shape) if asymmetric else None,
+        output_form=output_form,
+        truncation=truncation,
+        duration_cap=float(rng.uniform(0.1, 0.4)),
+        epsilon=1e-3,
+        lead=lead,
+        rest_pose=rng.uniform(0.0, 0.2, n_channels),
+        fallbacks=default_fallbacks(classes),
+        mean_durations={"sil": 0.2, "AA": 0.1},
+    )
+
+
+def random_events(
+    rng: np.random.Generator,
+    n: int,
+    *,
+    start: float = 0.0,
+    gaps: bool = True,
+    onset_only: bool = False,
+) -> list[PhonemeEvent]:
+    """n non-overlapping events in time order, durations 20-300 ms (pauses up to 1.5 s)."""
+    events = []
+    t = start
+    for _ in range(n):
+        phoneme = str(rng.choice(PHONEMES))
+        duration = float(rng.uniform(0.3, 1.5) if phoneme == "sil" else rng.uniform(0.02, 0.3))
+        if gaps and rng.random() < 0.15:
+            t += float(rng.uniform(0.01, 0.4))
+        events.append(PhonemeEvent(phoneme, t, None if onset_only else t + duration))
+        t += duration
+    return events

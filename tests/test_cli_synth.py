@@ -1,0 +1,58 @@
+import csv
+import io
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dam_live.cli import main
+from dam_live.model import load_default_model
+
+
+def test_text_to_csv_on_stdout(capsys):
+    assert main(["synth", "--text", "hello world", "--fps", "30"]) == 0
+    rows = list(csv.reader(io.StringIO(capsys.readouterr().out)))
+    model = load_default_model()
+    assert rows[0] == ["time", *model.channels]
+    values = np.array(rows[1:], dtype=float)
+    assert values.shape[1] == 1 + model.n_channels
+    np.testing.assert_allclose(np.diff(values[:, 0]), 1 / 30, atol=2e-6)
+    jaw = values[:, 1 + model.channels.index("JawOpen")]
+    assert jaw.max() > 0.2 and jaw[0] < 0.05  # speaks, starting from rest
+
+
+def test_phonemes_file_to_jsonl(tmp_path):
+    src = tmp_path / "p.jsonl"
+    src.write_text('{"phoneme": "AA", "start": 0.1, "end": 0.3}\n')
+    out = tmp_path / "f.jsonl"
+    assert main(["synth", "--phonemes", str(src), "--out", str(out)]) == 0
+    frames = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(frames) == 19 and frames[12]["weights"]["JawOpen"] > 0.3
+
+
+def test_bad_input_is_an_error_not_a_traceback(tmp_path, capsys):
+    src = tmp_path / "p.jsonl"
+    src.write_text('{"phoneme": "QQ", "start": 0.1, "end": 0.3}\n')
+    assert main(["synth", "--phonemes", str(src)]) == 1
+    assert "unknown phoneme 'QQ'" in capsys.readouterr().err
+    assert main(["synth", "--phonemes", str(src), "--lenient"]) == 0
+    assert "read as silence" in capsys.readouterr().err
+
+
+def test_python_dash_m_and_stdin():
+    result = subprocess.run(
+        [sys.executable, "-m", "dam_live", "synth", "--phonemes", "-", "--fps", "10"],
+        input='{"phoneme": "M", "start": 0.0, "end": 0.2}\n',
+        capture_output=True, text=True, timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines()[0].startswith("time,")
+    assert len(result.stdout.splitlines()) == 1 + 3
+
+
+def test_help_explains_inputs(capsys):
+    with pytest.raises(SystemExit):
+        main(["synth", "--help"])
+    assert "JSON Lines" in capsys.readouterr().out

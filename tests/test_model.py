@@ -1,0 +1,108 @@
+import json
+
+import numpy as np
+import pytest
+
+from dam_live.errors import ModelError
+from dam_live.model import DamModel, default_fallbacks, default_model_path, load_default_model, load_model
+from dam_live.phonemes import PHONEMES
+from factories import random_model
+
+
+def test_save_load_round_trip_is_exact(tmp_path, rng):
+    for per_channel, asymmetric in [(False, False), (True, True)]:
+        model = random_model(rng, per_channel=per_channel, asymmetric=asymmetric, lead=0.02)
+        path = tmp_path / "m.json"
+        model.save(path)
+        loaded = load_model(path)
+        for name in ("coefficients", "sigma", "rest_pose"):
+            assert np.array_equal(getattr(loaded, name), getattr(model, name))
+        if asymmetric:
+            assert np.array_equal(loaded.sigma_after, model.sigma_after)
+        assert loaded.to_dict() == model.to_dict()
+        assert loaded.to_json() == model.to_json()
+
+
+def test_default_model_is_embedded_and_complete():
+    assert default_model_path().is_file()
+    model = load_default_model()
+    assert "JawOpen" in model.channels
+    table = model.phoneme_class_table()
+    assert table.shape == (len(PHONEMES),) and table.min() >= 0
+    assert model.metadata, "the default model must say where it comes from"
+
+
+def _bad(tmp_path, mutate):
+    data = random_model(np.random.default_rng(1)).to_dict()
+    mutate(data)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.mark.parametrize(
+    "mutate, field",
+    [
+        (lambda d: d.update(version=99), "version"),
+        (lambda d: d.update(format="other"), "format"),
+        (lambda d: d.pop("coefficients"), "coefficients"),
+        (lambda d: d.update(coefficients=[[[0.0]]]), "coefficients"),
+        (lambda d: d.update(sigma=[-1.0] * len(d["classes"])), "sigma"),
+        (lambda d: d.update(sigma=[1.0, 2.0]), "sigma"),
+        (lambda d: d.update(output_form="product"), "output_form"),
+        (lambda d: d.update(truncation=0), "truncation"),
+        (lambda d: d.update(duration_cap="long"), "duration_cap"),
+        (lambda d: d.update(rest_pose=[0.0]), "rest_pose"),
+        (lambda d: d.update(channels=["a", "a", "b", "c", "d"]), "channels"),
+        (lambda d: d.update(classes=["sil"] + ["QQ"] * (len(d["classes"]) - 1)), "classes"),
+        (lambda d: d.update(fallbacks={}), "fallbacks"),
+        (lambda d: d.update(fallbacks={"ZH": "XX"}), "fallbacks"),
+        (lambda d: d.update(order=-1), "order"),
+        (lambda d: d.update(lead=3.0), "lead"),
+        (lambda d: d.update(colour="red"), "colour"),
+        (lambda d: d["coefficients"][0][0].__setitem__(0, None), "coefficients"),
+    ],
+)
+def test_bad_file_names_field(tmp_path, mutate, field):
+    path = _bad(tmp_path, mutate)
+    with pytest.raises(ModelError) as info:
+        load_model(path)
+    assert field in str(info.value) and str(path) in str(info.value)
+
+
+def test_nan_coefficient_is_rejected(rng):
+    model = random_model(rng)
+    coefficients = model.coefficients.copy()
+    coefficients[0, 0, 0] = np.nan
+    with pytest.raises(ModelError, match="coefficients: contains NaN"):
+        model.replace(coefficients=coefficients)
+
+
+def test_not_json_and_missing_file(tmp_path):
+    bad = tmp_path / "x.json"
+    bad.write_text("{not json")
+    with pytest.raises(ModelError, match="not valid JSON"):
+        load_model(bad)
+    with pytest.raises(ModelError, match="cannot read"):
+        load_model(tmp_path / "missing.json")
+
+
+def test_default_fallbacks_cover_everything_by_viseme():
+    fallbacks = default_fallbacks(["sil", "AA", "P", "S", "CH"])
+    assert fallbacks["B"] == "P" and fallbacks["M"] == "P"
+    assert fallbacks["ZH"] == "CH" and fallbacks["Z"] == "S"
+    assert fallbacks["AE"] == "AA"
+    assert set(fallbacks) | {"sil", "AA", "P", "S", "CH"} == set(PHONEMES)
+
+
+def test_class_of_uses_fallbacks_and_aliases(rng):
+    model = random_model(rng)
+    assert model.classes[model.class_of("sp")] == "sil"
+    missing = next(p for p in PHONEMES if p not in model.classes)
+    assert model.classes[model.class_of(missing)] == model.fallbacks[missing]
+
+
+def test_arrays_are_read_only(rng):
+    model = random_model(rng)
+    with pytest.raises(ValueError):
+        model.coefficients[0, 0, 0] = 1.0

@@ -1,0 +1,232 @@
+"""The streaming evaluator: equal to offline behind the watermark, bounded, robust."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dam_live.errors import EventError, PhonemeError
+from dam_live.events import PhonemeEvent as E
+from dam_live.stream import StreamBank, StreamingEvaluator
+from dam_live.synth import frame_times, synthesize
+from factories import random_events, random_model
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    form=st.sampled_from(["sum", "normalised"]),
+    onset_only=st.booleans(),
+    chunks=st.lists(st.integers(1, 6), min_size=1, max_size=30),
+    fps=st.sampled_from([25.0, 60.0, 100.0]),
+)
+def test_streamed_frames_equal_offline_behind_watermark(seed, form, onset_only, chunks, fps):
+    rng = np.random.default_rng(seed)
+    model = random_model(rng, output_form=form, per_channel=bool(rng.integers(2)),
+                         asymmetric=bool(rng.integers(2)), lead=float(rng.uniform(0, 0.05)))
+    events = random_events(rng, int(rng.integers(1, 40)), onset_only=onset_only)
+    times = frame_times(events[-1].start + 1.0, fps)
+    stream = StreamingEvaluator(model)
+    emitted_t, emitted_w = [], []
+    next_frame = 0
+    pushed = 0
+    chunk_iter = iter(chunks * 50)
+    while pushed < len(events):
+        size = next(chunk_iter)
+        stream.push_many(events[pushed : pushed + size])
+        pushed += size
+        if pushed >= len(events):
+            stream.end_utterance(events[-1].end if events[-1].end is not None
+                                 else events[-1].start + model.mean_duration(events[-1].phoneme))
+        # ask for every frame now behind the watermark, in a random block size
+        ready = np.searchsorted(times, stream.watermark, side="left")
+        while next_frame < ready:
+            block = int(rng.integers(1, 8))
+            chunk = times[next_frame : min(ready, next_frame + block)]
+            got = stream.frames(chunk) if chunk.size > 1 else stream.frame(chunk[0])[None]
+            emitted_t.append(chunk)
+            emitted_w.append(got)
+            next_frame += chunk.size
+    # after the last push every remaining frame is final
+    rest = times[next_frame:]
+    if rest.size:
+        emitted_t.append(rest)
+        emitted_w.append(stream.frames(rest))
+    t = np.concatenate(emitted_t)
+    expected = synthesize(model, events, t)
+    np.testing.assert_allclose(np.concatenate(emitted_w), expected, atol=1e-9)
+    assert stream.active <= 40
+
+
+def test_memory_stays_bounded_over_a_long_stream(rng):
+    model = random_model(rng)
+    stream = StreamingEvaluator(model, capacity=64)
+    t = 0.0
+    most = 0
+    for _ in range(5000):  # about 10 minutes of speech
+        duration = float(rng.uniform(0.03, 0.2))
+        stream.push(E("AA", t, t + duration))
+        t += duration
+        stream.frame(t - 0.5)
+        most = max(most, stream.active)
+    assert most < 40
+    assert stream.stats["dropped_overflow"] == 0
+
+
+def test_watermark_rises_with_events(rng):
+    model = random_model(rng)
+    stream = StreamingEvaluator(model)
+    assert stream.watermark == -math.inf
+    stream.push(E("AA", 0.0, 0.2))
+    w1 = stream.watermark
+    stream.push(E("B", 0.2, 0.3))
+    assert stream.watermark > w1
+    assert stream.watermark <= 0.3
+
+
+def test_rest_pose_before_anything_and_after_interrupt(rng):
+    model = random_model(rng, output_form="normalised")
+    stream = StreamingEvaluator(model, fade_length=0.1)
+    np.testing.assert_array_equal(stream.frame(0.0), model.rest_pose)
+    stream.push_many(random_events(rng, 30, start=0.0))
+    times = np.arange(0.0, 3.0, 1 / 120)
+    before = stream.frames(times[times < 1.0])
+    stream.interrupt(1.0)
+    after = stream.frames(times[times >= 1.0])
+    frames = np.vstack([before, after])
+    # smooth: no step larger than the largest step before the interrupt (plus slack)
+    steps = np.abs(np.diff(frames, axis=0)).max(axis=1)
+    at = np.searchsorted(times, 1.0)
+    assert steps[at - 1 : at + 15].max() <= max(steps[:at].max() * 1.5, 1e-6)
+    # back at rest once the fade is over, and the window is empty
+    np.testing.assert_allclose(stream.frame(1.2), model.rest_pose, atol=1e-12)
+    assert stream.active == 0
+    # a new utterance after the interrupt plays normally
+    stream.push(E("AA", 2.0, 2.3))
+    assert np.any(stream.frame(2.15) != model.rest_pose)
+
+
+def test_interrupt_fade_is_monotone_towards_rest_for_held_vowel(rng):
+    model = random_model(rng, order=0, output_form="sum")
+    stream = StreamingEvaluator(model, fade_length=0.2)
+    stream.push(E("sil", 0.0, 0.5))
+    stream.push(E("AA", 0.5, 1.5))  # centre at 1.0: fully dominant at the interrupt
+    stream.frame(1.0)
+    stream.interrupt(1.0)
+    distance = [np.abs(stream.frame(t) - model.rest_pose).max() for t in np.linspace(1.0, 1.25, 26)]
+    assert all(b <= a + 1e-12 for a, b in zip(distance, distance[1:]))
+    assert distance[-1] == 0.0 and distance[0] > 0.0
+
+
+def test_going_back_in_time_strict_and_lenient(rng):
+    model = random_model(rng)
+    strict = StreamingEvaluator(model)
+    strict.push(E("AA", 0.0, 0.5))
+    with pytest.raises(EventError, match="time order"):
+        strict.push(E("B", 0.2, 0.7))
+    with pytest.raises(EventError):
+        strict.push(E("B", 0.1, 0.3))  # entirely in the past
+    lenient = StreamingEvaluator(model, strict=False)
+    lenient.push(E("AA", 0.0, 0.5))
+    assert lenient.push(E("B", 0.2, 0.7)) is True  # clipped to [0.5, 0.7]
+    assert lenient.push(E("P", 0.1, 0.3)) is False
+    assert lenient.stats["clipped"] == 1 and lenient.stats["dropped_backwards"] == 1
+
+
+def test_frames_before_retained_window(rng):
+    model = random_model(rng)
+    stream = StreamingEvaluator(model)
+    for i in range(50):
+        stream.push(E("AA", i * 0.1, i * 0.1 + 0.1))
+    stream.frame(4.0)
+    with pytest.raises(EventError, match="retained window"):
+        stream.frame(0.1)
+    lenient = StreamingEvaluator(model, strict=False)
+    for i in range(50):
+        lenient.push(E("AA", i * 0.1, i * 0.1 + 0.1))
+    lenient.frame(4.0)
+    lenient.frame(0.1)
+    assert lenient.stats["frames_before_window"] == 1
+
+
+def test_bad_frame_times(rng):
+    stream = StreamingEvaluator(random_model(rng))
+    with pytest.raises(EventError):
+        stream.frame(float("nan"))
+    with pytest.raises(EventError):
+        stream.frames([0.2, 0.1])
+    with pytest.raises(EventError):
+        stream.frames([])
+
+
+def test_unknown_phonemes(rng):
+    model = random_model(rng)
+    with pytest.raises(PhonemeError):
+        StreamingEvaluator(model).push(E("QQ", 0.0, 0.1))
+    lenient = StreamingEvaluator(model, on_unknown="fallback")
+    assert lenient.push(E("QQ", 0.0, 0.1))
+    assert lenient.stats["unknown_phonemes"] == 1
+
+
+def test_flood_is_bounded(rng):
+    model = random_model(rng)
+    stream = StreamingEvaluator(model, strict=False, capacity=32)
+    accepted = stream.push_many(E("AA", i * 0.05, i * 0.05 + 0.05) for i in range(1000))
+    assert accepted == 32 and stream.active == 32
+    assert stream.stats["dropped_overflow"] == 1000 - 32
+    with pytest.raises(EventError, match="window full"):
+        full = StreamingEvaluator(model, capacity=8)
+        full.push_many(E("AA", i * 0.05, i * 0.05 + 0.05) for i in range(20))
+
+
+def test_late_event_is_counted(rng):
+    model = random_model(rng)
+    stream = StreamingEvaluator(model)
+    stream.frame(1.0)
+    stream.push(E("AA", 0.9, 1.1))
+    assert stream.stats["late"] == 1
+
+
+def test_reset_forgets_events(rng):
+    model = random_model(rng)
+    stream = StreamingEvaluator(model)
+    stream.push_many(random_events(rng, 10))
+    stream.frame(0.5)
+    stream.reset()
+    assert stream.active == 0 and stream.watermark == -math.inf
+    stream.push(E("AA", 0.0, 0.2))  # earlier times are fine again
+    np.testing.assert_allclose(stream.frame(0.1), synthesize(model, [E("AA", 0.0, 0.2)], np.array([0.1]))[0])
+
+
+def test_open_event_holds_until_next_onset(rng):
+    model = random_model(rng)
+    stream = StreamingEvaluator(model)
+    stream.push(E("AA", 0.0))
+    stream.frames(np.linspace(0, 1.0, 10))  # open event stretched to the latest frame
+    stream.push(E("sil", 0.4))
+    expected = synthesize(model, [E("AA", 0.0, 0.4), E("sil", 0.4)], np.array([0.2]))
+    assert stream.watermark < 0.4
+    # frame 0.2 is behind the watermark only once the sil is closed too
+    stream.end_utterance(0.9)
+    np.testing.assert_allclose(stream.frames(np.array([1.0])), synthesize(model, [E("AA", 0.0, 0.4), E("sil", 0.4, 0.9)], np.array([1.0])), atol=1e-12)
+    assert expected.shape == (1, model.n_channels)
+
+
+def test_bank_tick_equals_single_streams(rng):
+    model = random_model(rng, n_channels=6, output_form="normalised")
+    bank = StreamBank(model, 5, capacity=64)
+    singles = [StreamingEvaluator(model, capacity=64) for _ in range(5)]
+    sequences = [random_events(rng, int(rng.integers(1, 25)), onset_only=bool(i % 2)) for i in range(5)]
+    for i, events in enumerate(sequences):
+        bank[i].push_many(events)
+        singles[i].push_many(events)
+    bank[3].interrupt(1.0)
+    singles[3].interrupt(1.0)
+    for t in np.arange(0.0, 4.0, 1 / 60):
+        offsets = np.arange(5) * 0.01
+        out = bank.tick(t + offsets)
+        for i in range(5):
+            np.testing.assert_allclose(out[i], singles[i].frame(t + offsets[i]), atol=1e-12)
+    assert [bank[i].active for i in range(5)] == [s.active for s in singles]

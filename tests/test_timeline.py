@@ -1,0 +1,46 @@
+import numpy as np
+import pytest
+
+from dam_live.errors import EventError
+from dam_live.events import PhonemeEvent as E
+from dam_live.timeline import instances_from_events, resolve_segments
+from factories import random_model
+
+
+@pytest.fixture
+def model(rng):
+    return random_model(rng, lead=0.01)
+
+
+def test_gap_is_filled_with_silence(model):
+    segments, counters = resolve_segments(model, [E("AA", 0.0, 0.1), E("B", 0.3, 0.4)])
+    assert segments == [("AA", 0.0, 0.1), ("sil", 0.1, 0.3), ("B", 0.3, 0.4)]
+    assert counters["gaps_filled"] == 1
+
+
+def test_tiny_gaps_and_overlaps_are_closed(model):
+    segments, _ = resolve_segments(model, [E("AA", 0.0, 0.1), E("B", 0.1005, 0.2), E("P", 0.1995, 0.3)])
+    assert segments == [("AA", 0.0, 0.1), ("B", 0.1, 0.2), ("P", 0.2, 0.3)]
+
+
+def test_onset_only_events_end_at_next_onset(model):
+    segments, _ = resolve_segments(model, [E("AA", 0.0), E("sil", 0.25)])
+    assert segments[0] == ("AA", 0.0, 0.25)
+    assert segments[1] == ("sil", 0.25, 0.25 + model.mean_duration("sil"))
+
+
+def test_overlap_is_an_error_when_strict_and_clipped_otherwise(model):
+    events = [E("AA", 0.0, 0.2), E("B", 0.1, 0.3), E("P", 0.05, 0.15)]
+    with pytest.raises(EventError, match="before the previous event ends"):
+        resolve_segments(model, events)
+    segments, counters = resolve_segments(model, events, strict=False)
+    assert segments == [("AA", 0.0, 0.2), ("B", 0.2, 0.3)]
+    assert counters == {"clipped": 1, "dropped_overlap": 1, "gaps_filled": 0}
+
+
+def test_instances_use_lead_and_duration_cap(model):
+    inst = instances_from_events(model, [E("sil", 0.0, 2.0), E("AA", 2.0, 2.1)])
+    np.testing.assert_allclose(inst.mu, [1.0 - model.lead, 2.05 - model.lead])
+    np.testing.assert_allclose(inst.dur, [2.0, 0.1])
+    np.testing.assert_allclose(inst.dspan, [min(2.0, model.duration_cap), min(0.1, model.duration_cap)])
+    assert inst.cls.dtype == np.int32 and np.all(np.isinf(inst.fade))
