@@ -39,7 +39,7 @@ _BLOCK_SIGNATURE = (
 _STREAMS_SIGNATURE = (
     "void(float64[::1], int32[::1], int32[:, ::1], float64[:, ::1], float64[:, ::1], "
     "float64[:, ::1], float64[:, ::1], float64, float64[:, :, ::1], float64[:, ::1], "
-    "float64[:, ::1], float64, float64, boolean, boolean, float64[::1], float64[:, ::1])"
+    "float64[:, ::1], float64, float64, float64, boolean, boolean, float64[::1], float64[:, ::1])"
 )
 
 
@@ -62,6 +62,11 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, truncati
     dt = t - mu
     n_coef = coef.shape[1]
     n_channels = coef.shape[2]
+    if shared_span:
+        # One span for every channel: test the truncation before any work.
+        span = span_before[k, 0] * dspan
+        if abs(dt) > truncation * span:
+            return
     u = dt / dur
     # Horner, vectorised over channels: acc = A_k(u).
     for c in range(n_channels):
@@ -70,9 +75,6 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, truncati
         for c in range(n_channels):
             acc[c] = acc[c] * u + coef[k, m, c]
     if shared_span:
-        span = span_before[k, 0] * dspan
-        if abs(dt) > truncation * span:
-            return
         d = math.exp(-(dt * dt) / (2.0 * span * span))
         gd = g * d
         for c in range(n_channels):
@@ -130,9 +132,10 @@ def evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_bef
 
 @njit(_STREAMS_SIGNATURE, cache=True)
 def evaluate_streams(times, counts, cls, mu, dur, dspan, fade, fade_length, coef, span_before,
-                     span_after, truncation, epsilon, normalised, shared_span, rest, out):
+                     span_after, truncation, epsilon, reach, normalised, shared_span, rest, out):
     """One tick of many streams sharing one model: stream s at times[s] from
-    its counts[s] instances in row s of the instance arrays, into out (S, C)."""
+    its counts[s] instances (sorted by centre) in row s of the instance
+    arrays, into out (S, C)."""
     n_channels = coef.shape[2]
     acc = np.empty(n_channels)
     numerator = np.empty(n_channels)
@@ -142,6 +145,10 @@ def evaluate_streams(times, counts, cls, mu, dur, dspan, fade, fade_length, coef
         numerator[:] = 0.0
         denominator[:] = 0.0
         for j in range(counts[s]):
+            if mu[s, j] < t - reach:
+                continue
+            if mu[s, j] > t + reach:
+                break  # sorted by centre: the rest are further ahead
             g = _fade_weight(t, fade[s, j], fade_length)
             _accumulate(t, cls[s, j], mu[s, j], dur[s, j], dspan[s, j], g, coef, span_before,
                         span_after, truncation, shared_span, acc, numerator, denominator)
@@ -159,4 +166,540 @@ def warm_up() -> None:
                    False, True, np.zeros(1), out)
     evaluate_streams(one, np.ones(1, np.int32), cls.reshape(1, 1), one.reshape(1, 1),
                      one.reshape(1, 1), one.reshape(1, 1), one.reshape(1, 1), 0.1, coef, span,
-                     span, 3.0, 1e-4, True, False, np.zeros(1), out)
+                     span, 3.0, 1e-4, 1.0, True, False, np.zeros(1), out)
+
+
+# ---------------------------------------------------------------------------
+# Training kernels (dam_live.train): design matrices, losses and gradients of
+# DAM and of the two baselines of the paper (Cohen-Massaro, MMM). Checked
+# against NumPy references in tests/test_kernels_train.py.
+#
+# Many utterances are packed one after another: the frames of utterance q are
+# rows frame_offsets[q]:frame_offsets[q + 1] of times/targets, its instances
+# (sorted by centre) instance_offsets[q]:instance_offsets[q + 1]; an instance
+# only reaches the frames of its own utterance. Offsets are int64 (Q + 1,).
+# ---------------------------------------------------------------------------
+
+_DAM_GRAM_SIGNATURE = (
+    "void(float64[::1], int64[::1], int32[::1], float64[::1], float64[::1], float64[::1], "
+    "int64[::1], float64[:, ::1], float64[:, ::1], int64, float64, float64, boolean, "
+    "float64[:, ::1], float64[:, :, ::1], float64[:, ::1])"
+)
+_DAM_LOSS_SIGNATURE = (
+    "float64(float64[::1], int64[::1], int32[::1], float64[::1], float64[::1], float64[::1], "
+    "int64[::1], float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[::1], float64, "
+    "float64, boolean, float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], "
+    "float64[::1])"
+)
+_CM_LOSS_SIGNATURE = (
+    "float64(float64[::1], int64[::1], int32[::1], float64[::1], int64[::1], float64[:, ::1], "
+    "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64, "
+    "float64[:, ::1], float64[:, ::1], boolean, float64[:, ::1], float64[:, ::1], "
+    "float64[:, ::1], float64[:, ::1])"
+)
+_CM_GRAM_SIGNATURE = (
+    "void(float64[::1], int64[::1], int32[::1], float64[::1], int64[::1], float64[:, ::1], "
+    "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64, float64[:, ::1], "
+    "float64[:, :, ::1], float64[:, ::1])"
+)
+_MMM_LOSS_SIGNATURE = (
+    "float64(int64[::1], int32[::1], float64[::1], float64[:, ::1], float64[:, ::1], float64, "
+    "int64, float64[:, ::1], float64[:, ::1], boolean, float64[:, ::1], float64[:, ::1])"
+)
+
+
+@njit(cache=True)
+def _max_instances(instance_offsets):
+    most = 0
+    for q in range(instance_offsets.shape[0] - 1):
+        most = max(most, instance_offsets[q + 1] - instance_offsets[q])
+    return most
+
+
+@njit(cache=True)
+def _utterance_reach(dspan, j0, j1, max_span, truncation):
+    longest = 0.0
+    for j in range(j0, j1):
+        longest = max(longest, dspan[j])
+    return truncation * max_span * longest
+
+
+@njit(_DAM_GRAM_SIGNATURE, cache=True)
+def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
+              order, truncation, epsilon, normalised, targets, gram, rhs):
+    """Accumulate the DAM animeme-step normal equations into gram and rhs.
+
+    Column 0 of the design is the rest pose (an intercept of ones); column
+    1 + k * (order + 1) + m holds sum_{j: k(j)=k} Dhat_j(t) u_j**m. gram has
+    shape (G, P, P): G = 1 when every channel shares the spans (column 0 of
+    span_before/after is used), else G = C and gram[c] uses channel c's
+    spans. rhs (P, C) += Phi_c^T y_c.
+    """
+    n_coef = order + 1
+    n_channels = targets.shape[1]
+    n_groups = gram.shape[0]
+    max_span = max(span_before.max(), span_after.max())
+    most = _max_instances(instance_offsets)
+    cols = np.empty(most * n_coef + 1, np.int64)
+    vals = np.empty(most * n_coef + 1)
+    dom = np.empty(most)
+    uu = np.empty(most)
+    kk = np.empty(most, np.int64)
+    for q in range(frame_offsets.shape[0] - 1):
+        j0, j1 = instance_offsets[q], instance_offsets[q + 1]
+        reach = _utterance_reach(dspan, j0, j1, max_span, truncation)
+        lo = j0
+        for i in range(frame_offsets[q], frame_offsets[q + 1]):
+            t = times[i]
+            while lo < j1 and mu[lo] < t - reach:
+                lo += 1
+            for g in range(n_groups):
+                na = 0
+                total = 0.0
+                j = lo
+                while j < j1 and mu[j] <= t + reach:
+                    dt = t - mu[j]
+                    k = cls[j]
+                    if dt <= 0.0:
+                        span = span_before[k, g] * dspan[j]
+                    else:
+                        span = span_after[k, g] * dspan[j]
+                    if abs(dt) <= truncation * span:
+                        d = math.exp(-(dt * dt) / (2.0 * span * span))
+                        dom[na] = d
+                        uu[na] = dt / dur[j]
+                        kk[na] = k
+                        total += d
+                        na += 1
+                    j += 1
+                scale = 1.0 / (epsilon + total) if normalised else 1.0
+                cols[0] = 0
+                vals[0] = 1.0
+                n = 1
+                for a in range(na):
+                    x = dom[a] * scale
+                    base = 1 + kk[a] * n_coef
+                    for m in range(n_coef):
+                        cols[n] = base + m
+                        vals[n] = x
+                        n += 1
+                        x *= uu[a]
+                for a in range(n):
+                    ca = cols[a]
+                    va = vals[a]
+                    for b in range(n):
+                        gram[g, ca, cols[b]] += va * vals[b]
+                    if n_groups == 1:
+                        for c in range(n_channels):
+                            rhs[ca, c] += va * targets[i, c]
+                    else:
+                        rhs[ca, g] += va * targets[i, g]
+
+
+@njit(_DAM_LOSS_SIGNATURE, cache=True)
+def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
+              span_after, rest, truncation, epsilon, normalised, targets, pred, grad_before,
+              grad_after, grad_lead):
+    """Squared error of DAM against targets, its prediction and gradients.
+
+    Returns sum (w - y)**2 and writes pred (T, C); adds dE/dlog(sigma) to
+    grad_before/grad_after (K, C) (the span used at dt <= 0 / dt > 0) and
+    dE/dlead to grad_lead[0] (lead shifts every centre earlier). The
+    truncation edge is treated as fixed (its jump is not differentiated).
+    """
+    n_coef = coef.shape[1]
+    n_channels = coef.shape[2]
+    max_span = max(span_before.max(), span_after.max())
+    most = _max_instances(instance_offsets)
+    dom = np.zeros((most, n_channels))
+    amp = np.empty((most, n_channels))
+    slope = np.empty((most, n_channels))
+    ratio = np.empty((most, n_channels))  # dt**2 / span**2
+    dts = np.empty(most)
+    kk = np.empty(most, np.int64)
+    loss = 0.0
+    lead = 0.0
+    for q in range(frame_offsets.shape[0] - 1):
+        j0, j1 = instance_offsets[q], instance_offsets[q + 1]
+        reach = _utterance_reach(dspan, j0, j1, max_span, truncation)
+        lo = j0
+        for i in range(frame_offsets[q], frame_offsets[q + 1]):
+            t = times[i]
+            while lo < j1 and mu[lo] < t - reach:
+                lo += 1
+            na = 0
+            j = lo
+            while j < j1 and mu[j] <= t + reach:
+                dt = t - mu[j]
+                k = cls[j]
+                u = dt / dur[j]
+                last_span = -1.0
+                last_d = 0.0
+                any_inside = False
+                for c in range(n_channels):
+                    if dt <= 0.0:
+                        span = span_before[k, c] * dspan[j]
+                    else:
+                        span = span_after[k, c] * dspan[j]
+                    if abs(dt) <= truncation * span:
+                        if span != last_span:
+                            last_span = span
+                            last_d = math.exp(-(dt * dt) / (2.0 * span * span))
+                        dom[na, c] = last_d
+                        ratio[na, c] = (dt * dt) / (span * span)
+                        any_inside = True
+                    else:
+                        dom[na, c] = 0.0
+                        ratio[na, c] = 0.0
+                if any_inside:
+                    for c in range(n_channels):
+                        p = coef[k, n_coef - 1, c]
+                        dp = 0.0
+                        for m in range(n_coef - 2, -1, -1):
+                            dp = dp * u + p
+                            p = p * u + coef[k, m, c]
+                        amp[na, c] = p
+                        slope[na, c] = dp / dur[j]
+                    dts[na] = dt
+                    kk[na] = k
+                    na += 1
+                j += 1
+            for c in range(n_channels):
+                numerator = 0.0
+                denominator = epsilon
+                for a in range(na):
+                    numerator += dom[a, c] * amp[a, c]
+                    denominator += dom[a, c]
+                offset = numerator / denominator if normalised else numerator
+                w = rest[c] + offset
+                pred[i, c] = w
+                r = w - targets[i, c]
+                loss += r * r
+                gw = 2.0 * r
+                if gw == 0.0:
+                    continue
+                inv = 1.0 / denominator if normalised else 1.0
+                for a in range(na):
+                    d = dom[a, c]
+                    if d == 0.0:
+                        continue
+                    if normalised:
+                        dwdd = (amp[a, c] - offset) * inv
+                    else:
+                        dwdd = amp[a, c]
+                    g = gw * dwdd * d
+                    if dts[a] <= 0.0:
+                        grad_before[kk[a], c] += g * ratio[a, c]
+                    else:
+                        grad_after[kk[a], c] += g * ratio[a, c]
+                    # d(dt)/d(lead) = 1; dD/d(dt) = -D dt / span**2
+                    if dts[a] != 0.0:
+                        lead -= g * ratio[a, c] / dts[a]
+                    lead += gw * d * slope[a, c] * inv
+    grad_lead[0] += lead
+    return loss
+
+
+@njit(_CM_LOSS_SIGNATURE, cache=True)
+def _cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
+             target, power, targets, pred, want_grad, grad_alpha, grad_back, grad_fwd, grad_offset):
+    """Cohen-Massaro: F(t) = sum_s D_s T_s / sum_s D_s per channel.
+
+    D_s,c(t) = alpha[k,c] exp(-theta[k,c] |tau|**power), tau = t - mu_s -
+    offset[k,c], theta_back for tau < 0 and theta_fwd for tau >= 0; every
+    segment of an utterance reaches all its frames (no truncation). Returns
+    sum (F - y)**2 and writes pred; with want_grad adds dE/dlog(alpha),
+    dE/dlog(theta_back), dE/dlog(theta_fwd) and dE/d(offset) (K, C).
+    """
+    n_channels = alpha.shape[1]
+    most = _max_instances(instance_offsets)
+    dom = np.empty((most, n_channels))
+    expo = np.empty((most, n_channels))  # theta |tau|**power
+    dtau = np.empty((most, n_channels))  # d(theta |tau|**power)/d(offset)
+    loss = 0.0
+    for q in range(frame_offsets.shape[0] - 1):
+        j0, j1 = instance_offsets[q], instance_offsets[q + 1]
+        for i in range(frame_offsets[q], frame_offsets[q + 1]):
+            t = times[i]
+            for a in range(j1 - j0):
+                j = j0 + a
+                k = cls[j]
+                for c in range(n_channels):
+                    tau = t - mu[j] - offset[k, c]
+                    theta = theta_back[k, c] if tau < 0.0 else theta_fwd[k, c]
+                    x = abs(tau)
+                    if power == 1.0:
+                        e = theta * x
+                        de = -theta if tau > 0.0 else (theta if tau < 0.0 else 0.0)
+                    else:
+                        xp = x**power
+                        e = theta * xp
+                        de = 0.0 if x == 0.0 else -theta * power * xp / tau
+                    expo[a, c] = e
+                    dtau[a, c] = de
+                    dom[a, c] = alpha[k, c] * math.exp(-e)
+            for c in range(n_channels):
+                numerator = 0.0
+                denominator = 1e-300
+                for a in range(j1 - j0):
+                    numerator += dom[a, c] * target[cls[j0 + a], c]
+                    denominator += dom[a, c]
+                f = numerator / denominator
+                pred[i, c] = f
+                r = f - targets[i, c]
+                loss += r * r
+                if want_grad and r != 0.0:
+                    for a in range(j1 - j0):
+                        k = cls[j0 + a]
+                        g = 2.0 * r * (target[k, c] - f) / denominator * dom[a, c]
+                        grad_alpha[k, c] += g
+                        tau = t - mu[j0 + a] - offset[k, c]
+                        if tau < 0.0:
+                            grad_back[k, c] -= g * expo[a, c]
+                        else:
+                            grad_fwd[k, c] -= g * expo[a, c]
+                        grad_offset[k, c] -= g * dtau[a, c]
+    return loss
+
+
+@njit(_CM_GRAM_SIGNATURE, cache=True)
+def _cm_gram(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
+             power, targets, gram, rhs):
+    """Per-channel normal equations of the Cohen-Massaro targets (dominances
+    fixed): gram (C, K, K) += Phi_c^T Phi_c, rhs (K, C) += Phi_c^T y_c with
+    Phi_c[i, k] = sum_{s: k(s)=k} D_s,c(t_i) / sum_s D_s,c(t_i). Normalised
+    weights below 1e-12 are skipped (they change nothing at double precision
+    that matters for the fit)."""
+    n_channels = alpha.shape[1]
+    most = _max_instances(instance_offsets)
+    dom = np.empty(most)
+    for q in range(frame_offsets.shape[0] - 1):
+        j0, j1 = instance_offsets[q], instance_offsets[q + 1]
+        for i in range(frame_offsets[q], frame_offsets[q + 1]):
+            t = times[i]
+            for c in range(n_channels):
+                total = 1e-300
+                for a in range(j1 - j0):
+                    j = j0 + a
+                    k = cls[j]
+                    tau = t - mu[j] - offset[k, c]
+                    theta = theta_back[k, c] if tau < 0.0 else theta_fwd[k, c]
+                    d = alpha[k, c] * math.exp(-theta * abs(tau) ** power)
+                    dom[a] = d
+                    total += d
+                for a in range(j1 - j0):
+                    va = dom[a] / total
+                    if va < 1e-12:
+                        continue
+                    ka = cls[j0 + a]
+                    rhs[ka, c] += va * targets[i, c]
+                    for b in range(j1 - j0):
+                        vb = dom[b] / total
+                        if vb >= 1e-12:
+                            gram[c, ka, cls[j0 + b]] += va * vb
+
+
+@njit(cache=True)
+def _banded_cholesky(band, order):
+    """In place: the lower band (order+1, T) of an SPD matrix (band[d, i] =
+    A[i, i - d]) becomes its Cholesky factor L in the same layout."""
+    n = band.shape[1]
+    for i in range(n):
+        for d in range(min(order, i), 0, -1):
+            # L[i, i-d] = (A[i, i-d] - sum_{e>d} L[i, i-e] L[i-d, i-e]) / L[i-d, i-d]
+            s = band[d, i]
+            for e in range(d + 1, min(order, i) + 1):
+                s -= band[e, i] * band[e - d, i - d]
+            band[d, i] = s / band[0, i - d]
+        s = band[0, i]
+        for e in range(1, min(order, i) + 1):
+            s -= band[e, i] * band[e, i]
+        band[0, i] = math.sqrt(s)
+
+
+@njit(cache=True)
+def _banded_cholesky_solve(band, order, x):
+    """Solve L L^T x = b in place (x holds b) with the factor from _banded_cholesky."""
+    n = band.shape[1]
+    for i in range(n):
+        s = x[i]
+        for e in range(1, min(order, i) + 1):
+            s -= band[e, i] * x[i - e]
+        x[i] = s / band[0, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for e in range(1, min(order, n - 1 - i) + 1):
+            s -= band[e, i + e] * x[i + e]
+        x[i] = s / band[0, i]
+
+
+@njit(_MMM_LOSS_SIGNATURE, cache=True)
+def _mmm_loss(frame_offsets, labels, weights, means, precision, smoothing, order, targets, pred,
+              want_grad, grad_means, grad_log_precision):
+    """MMM trajectories (Ezzat et al. 2002), per utterance and channel:
+    (D S D + lambda W^T W) y = D S D m, W the difference operator of the
+    given order (1 or 2), D = diag(weights), S = diag(precision[label]),
+    m = means[label]. Writes pred (T, C), returns sum (y - z)**2 against
+    targets z; with want_grad adds dE/dmeans and dE/dlog(precision) (K, C).
+    """
+    n_channels = means.shape[1]
+    longest = 0
+    for q in range(frame_offsets.shape[0] - 1):
+        longest = max(longest, frame_offsets[q + 1] - frame_offsets[q])
+    # Pascal coefficients of the difference operator: order 1 -> (-1, 1), 2 -> (1, -2, 1).
+    stencil = np.zeros(order + 1)
+    stencil[0] = 1.0
+    for p in range(1, order + 1):  # convolve with (-1, 1) order times
+        for e in range(p, 0, -1):
+            stencil[e] = stencil[e - 1] - stencil[e]
+        stencil[0] = -stencil[0]
+    band = np.empty((order + 1, longest))
+    x = np.empty(longest)
+    g = np.empty(longest)
+    loss = 0.0
+    for q in range(frame_offsets.shape[0] - 1):
+        f0 = frame_offsets[q]
+        n = frame_offsets[q + 1] - f0
+        if n == 0:
+            continue
+        for c in range(n_channels):
+            bnd = band[:, :n]
+            bnd[:, :] = 0.0
+            # lambda W^T W: each row r of W touches frames r..r+order.
+            for r in range(n - order):
+                for a in range(order + 1):
+                    for b in range(a + 1):
+                        bnd[a - b, r + a] += smoothing * stencil[a] * stencil[b]
+            for i in range(n):
+                k = labels[f0 + i]
+                wsq = weights[f0 + i] * weights[f0 + i] * precision[k, c]
+                bnd[0, i] += wsq
+                x[i] = wsq * means[k, c]
+            _banded_cholesky(bnd, order)
+            _banded_cholesky_solve(bnd, order, x[:n])
+            for i in range(n):
+                pred[f0 + i, c] = x[i]
+                r = x[i] - targets[f0 + i, c]
+                loss += r * r
+                g[i] = 2.0 * r
+            if want_grad:
+                # dE/dm = B A^-1 (dE/dy); dE/ds_k = sum_{i: k} (A^-1 dE/dy)_i D_ii^2 (m_k - y_i)
+                _banded_cholesky_solve(bnd, order, g[:n])
+                for i in range(n):
+                    k = labels[f0 + i]
+                    w2 = weights[f0 + i] * weights[f0 + i]
+                    grad_means[k, c] += g[i] * w2 * precision[k, c]
+                    grad_log_precision[k, c] += g[i] * w2 * (means[k, c] - x[i]) * precision[k, c]
+    return loss
+
+
+# -- public wrappers: shape checks and output allocation ---------------------
+
+
+def _f64(a, ndim):
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    if a.ndim != ndim:
+        raise ValueError(f"expected a {ndim}-D array, got shape {a.shape}")
+    return a
+
+
+def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
+                   *, order, truncation, epsilon, normalised, targets, channel_shared):
+    """Normal equations of the DAM animeme step (see :func:`_dam_gram`).
+
+    Returns
+    -------
+    gram : np.ndarray [shape=(G, P, P)], G = 1 if channel_shared else C, P = 1 + K (order + 1)
+    rhs : np.ndarray [shape=(P, C)]
+    """
+    span_before, span_after = _f64(span_before, 2), _f64(span_after, 2)
+    targets = _f64(targets, 2)
+    n_params = 1 + span_before.shape[0] * (order + 1)
+    groups = 1 if channel_shared else targets.shape[1]
+    gram = np.zeros((groups, n_params, n_params))
+    rhs = np.zeros((n_params, targets.shape[1]))
+    _dam_gram(_f64(times, 1), np.ascontiguousarray(frame_offsets, np.int64), np.ascontiguousarray(cls, np.int32),
+              _f64(mu, 1), _f64(dur, 1), _f64(dspan, 1), np.ascontiguousarray(instance_offsets, np.int64),
+              span_before, span_after, int(order), float(truncation), float(epsilon), bool(normalised),
+              targets, gram, rhs)
+    return gram, rhs
+
+
+def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
+                   span_after, rest, *, truncation, epsilon, normalised, targets):
+    """DAM squared error, prediction and gradients (see :func:`_dam_loss`).
+
+    Returns
+    -------
+    loss : float
+    pred : np.ndarray [shape=(T, C)]
+    grad_before, grad_after : np.ndarray [shape=(K, C)], dE/dlog(sigma)
+    grad_lead : float, dE/dlead (seconds^-1)
+    """
+    coef = _f64(coef, 3)
+    targets = _f64(targets, 2)
+    pred = np.empty_like(targets)
+    grad_before = np.zeros((coef.shape[0], coef.shape[2]))
+    grad_after = np.zeros_like(grad_before)
+    grad_lead = np.zeros(1)
+    loss = _dam_loss(_f64(times, 1), np.ascontiguousarray(frame_offsets, np.int64),
+                     np.ascontiguousarray(cls, np.int32), _f64(mu, 1), _f64(dur, 1), _f64(dspan, 1),
+                     np.ascontiguousarray(instance_offsets, np.int64), coef, _f64(span_before, 2),
+                     _f64(span_after, 2), _f64(rest, 1), float(truncation), float(epsilon),
+                     bool(normalised), targets, pred, grad_before, grad_after, grad_lead)
+    return loss, pred, grad_before, grad_after, float(grad_lead[0])
+
+
+def train_cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
+                  target, *, power, targets, want_grad=True):
+    """Cohen-Massaro squared error, prediction and gradients (see :func:`_cm_loss`).
+
+    Returns (loss, pred (T, C), grad_log_alpha, grad_log_theta_back,
+    grad_log_theta_fwd, grad_offset), the gradients (K, C).
+    """
+    alpha = _f64(alpha, 2)
+    targets = _f64(targets, 2)
+    pred = np.empty_like(targets)
+    grads = [np.zeros_like(alpha) for _ in range(4)]
+    loss = _cm_loss(_f64(times, 1), np.ascontiguousarray(frame_offsets, np.int64),
+                    np.ascontiguousarray(cls, np.int32), _f64(mu, 1),
+                    np.ascontiguousarray(instance_offsets, np.int64), alpha, _f64(theta_back, 2),
+                    _f64(theta_fwd, 2), _f64(offset, 2), _f64(target, 2), float(power), targets, pred,
+                    bool(want_grad), *grads)
+    return (loss, pred, *grads)
+
+
+def train_cm_gram(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
+                  *, power, targets):
+    """Per-channel normal equations of the Cohen-Massaro targets: gram (C, K, K), rhs (K, C)."""
+    alpha = _f64(alpha, 2)
+    targets = _f64(targets, 2)
+    n_classes, n_channels = alpha.shape
+    gram = np.zeros((n_channels, n_classes, n_classes))
+    rhs = np.zeros((n_classes, n_channels))
+    _cm_gram(_f64(times, 1), np.ascontiguousarray(frame_offsets, np.int64), np.ascontiguousarray(cls, np.int32),
+             _f64(mu, 1), np.ascontiguousarray(instance_offsets, np.int64), alpha, _f64(theta_back, 2),
+             _f64(theta_fwd, 2), _f64(offset, 2), float(power), targets, gram, rhs)
+    return gram, rhs
+
+
+def train_mmm_loss(frame_offsets, labels, weights, means, precision, *, smoothing, order, targets,
+                   want_grad=True):
+    """MMM trajectories, squared error and gradients (see :func:`_mmm_loss`).
+
+    Returns (loss, pred (T, C), grad_means (K, C), grad_log_precision (K, C)).
+    """
+    if order not in (1, 2):
+        raise ValueError(f"difference order must be 1 or 2, got {order!r}")
+    means = _f64(means, 2)
+    targets = _f64(targets, 2)
+    pred = np.empty_like(targets)
+    grad_means = np.zeros_like(means)
+    grad_log_precision = np.zeros_like(means)
+    loss = _mmm_loss(np.ascontiguousarray(frame_offsets, np.int64), np.ascontiguousarray(labels, np.int32),
+                     _f64(weights, 1), means, _f64(precision, 2), float(smoothing), int(order), targets,
+                     pred, bool(want_grad), grad_means, grad_log_precision)
+    return loss, pred, grad_means, grad_log_precision
+
+
+__all__ += ["train_dam_gram", "train_dam_loss", "train_cm_loss", "train_cm_gram", "train_mmm_loss"]

@@ -151,6 +151,8 @@ class StreamingEvaluator:
         )
         self._slots = _slots if _slots is not None else _Slots(capacity)
         self._warned: set[str] = set()
+        self._one_time = np.empty(1)  # buffers of frame(t), the per-tick hot path
+        self._one_frame = np.empty((1, model.n_channels))
         self.stats: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
         self.reset()
 
@@ -330,9 +332,9 @@ class StreamingEvaluator:
         if not math.isfinite(t):
             raise EventError(f"frame time must be finite, got {t!r}")
         self._advance(t, t)
-        out = np.empty((1, self.model.n_channels))
-        self._evaluate(np.array([t]), out)
-        return out[0]
+        self._one_time[0] = t
+        self._evaluate(self._one_time, self._one_frame)
+        return self._one_frame[0].copy()
 
     # -- internals -----------------------------------------------------------
     def _evaluate(self, times: np.ndarray, out: np.ndarray) -> None:
@@ -501,6 +503,6 @@ class StreamBank:
         kernels.evaluate_streams(
             times, counts, arrays["cls"], arrays["mu"], arrays["dur"], arrays["dspan"], arrays["fade"],
             self.streams[0].fade_length, a["coef"], a["span_before"], a["span_after"], a["truncation"],
-            a["epsilon"], a["normalised"], a["shared_span"], a["rest"], self._out,
+            a["epsilon"], a["reach"], a["normalised"], a["shared_span"], a["rest"], self._out,
         )
         return self._out

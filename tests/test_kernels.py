@@ -68,7 +68,7 @@ def test_many_streams_kernel_equals_reference(rng, case):
     out = np.empty_like(expected)
     kernels.evaluate_streams(
         times, counts, cls, arrays["mu"], arrays["dur"], arrays["dspan"], arrays["fade"], 0.1,
-        a["coef"], a["span_before"], a["span_after"], a["truncation"], a["epsilon"], a["normalised"],
+        a["coef"], a["span_before"], a["span_after"], a["truncation"], a["epsilon"], a["reach"], a["normalised"],
         a["shared_span"], a["rest"], out,
     )
     np.testing.assert_allclose(out, expected, atol=1e-9)

@@ -1,0 +1,82 @@
+"""``dam-live bench``: speed and latency figures, printed (never asserted)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+__all__ = ["register"]
+
+_DESCRIPTION = """\
+Measure dam_live on this machine and print the figures.
+
+Core figures (52-channel model at the top level, the embedded default
+model under "default_model"): offline synthesis frames/s and the NumPy
+reference's on the same clip; per-frame latency through the streaming API
+(p50, p99, microseconds); stream-frames/s of the many-streams kernel and
+how many 60 fps streams one core sustains; process start to first frame
+with a cold and a warm numba cache. Optional groups: --train (training time
+on the shared GRID data, skipped if absent) and --live (loopback latency,
+jitter and streams through real sockets).
+"""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "bench",
+        help="measure speed and latency and print the figures",
+        description=_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--quick", action="store_true", help="shorter runs (a few seconds in all)")
+    parser.add_argument("--train", action="store_true", help="also time training on ../shared/data/grid-s1")
+    parser.add_argument("--live", action="store_true", help="also run the loopback transport benchmarks")
+    parser.add_argument("--data", metavar="DIR", help="training data folder for --train")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..bench import run_core_benchmarks
+
+    progress = (lambda message: print(f"bench: {message} ...", file=sys.stderr, flush=True))
+    results = run_core_benchmarks(quick=args.quick, progress=progress)
+    if args.train:
+        progress("training speed")
+        results["training"] = _training(args)
+    if args.live:
+        progress("live transports over loopback")
+        results["live"] = _live(args)
+    if args.json:
+        print(json.dumps(results, indent=1))
+    else:
+        _print_table(results)
+    return 0
+
+
+def _training(args: argparse.Namespace) -> dict:
+    try:
+        from ..train.speed import measure_training_speed
+    except ImportError as error:
+        return {"skipped": f"training benchmark not available ({error})"}
+    return measure_training_speed(data=args.data, quick=args.quick)
+
+
+def _live(args: argparse.Namespace) -> dict:
+    try:
+        from ..live.bench import run_live_benchmarks
+    except ImportError as error:
+        return {"skipped": f"live benchmark not available ({error})"}
+    return run_live_benchmarks(quick=args.quick)
+
+
+def _print_table(results: dict, indent: str = "") -> None:
+    for key, value in results.items():
+        if isinstance(value, dict):
+            print(f"{indent}{key}:")
+            _print_table(value, indent + "  ")
+        elif isinstance(value, float):
+            print(f"{indent}{key:48s} {value:,.6g}")
+        else:
+            print(f"{indent}{key:48s} {value}")
