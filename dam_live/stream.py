@@ -8,9 +8,10 @@ Call order::
     ev.watermark                                # frames before this are final
 
 It keeps a sliding window of the phoneme instances that can still
-influence a frame: an instance is dropped once frames have been asked for
-past its truncated support, so memory stays bounded over an unbounded
-stream (``capacity`` instances at most). Frames before
+influence a frame: instances are dropped (in batches, when the window is
+half full) once frames have been asked for past their truncated support,
+so memory stays bounded over an unbounded stream (``capacity`` instances
+at most). Frames before
 :attr:`~StreamingEvaluator.watermark` equal the offline evaluation of the
 whole sequence (:func:`dam_live.synth.synthesize`); later frames are
 provisional, because phonemes still to come reach back by the model's
@@ -150,6 +151,7 @@ class StreamingEvaluator:
             0.0, model.truncation * model.max_span() - 0.5
         )
         self._slots = _slots if _slots is not None else _Slots(capacity)
+        self._prune_at = max(2, capacity // 2)
         self._warned: set[str] = set()
         self._one_time = np.empty(1)  # buffers of frame(t), the per-tick hot path
         self._one_frame = np.empty((1, model.n_channels))
@@ -263,7 +265,9 @@ class StreamingEvaluator:
                 return self._reject("dropped_backwards", f"event {phoneme!r} has no duration left after clipping")
 
         if start - self._reach_back < self._latest:
-            self._count("late", f"event {phoneme!r} at {start!r} s arrived after frames in its reach")
+            # Normal when the lookahead is shorter than the model's reach:
+            # counted, logged at debug level only.
+            self.stats["late"] += 1
         if end is None:
             self._open_min_end = start + self.model.mean_duration(phoneme)
             provisional = max(self._open_min_end, self._latest)
@@ -354,7 +358,11 @@ class StreamingEvaluator:
                     f"frames cannot be asked for after the animemes they need were dropped"
                 )
             self._count("frames_before_window", f"frame at {first!r} s is before the retained window")
-        self._prune(first)
+        # Prune in batches, when the window is half full or a fade has ended:
+        # instances past their support add nothing (the kernels skip them),
+        # so keeping a few longer only costs memory, which stays bounded.
+        if self._slots.count[0] >= self._prune_at or first >= self._fade_until:
+            self._prune(first)
         if last > self._latest:
             self._latest = last
             if self._open >= 0 and last > self._slots.end[self._open]:
@@ -475,6 +483,7 @@ class StreamBank:
             for i in range(n_streams)
         ]
         self._args = model_kernel_args(model)
+        self._prune_at = self.streams[0]._prune_at
         self._out = np.empty((n_streams, model.n_channels))
 
     def __len__(self) -> int:
@@ -494,7 +503,7 @@ class StreamBank:
         arrays = self._arrays
         # Python bookkeeping only for the streams that need it this tick:
         # something to prune, an open event to extend, or a fade that ended.
-        need = (arrays["until"].min(axis=1) < times) | (arrays["open"] >= 0) | (times >= arrays["fade_until"])
+        need = (arrays["count"] >= self._prune_at) | (arrays["open"] >= 0) | (times >= arrays["fade_until"])
         for i in np.flatnonzero(need):
             self.streams[i]._advance(float(times[i]), float(times[i]))
         np.maximum(arrays["latest"], times, out=arrays["latest"])

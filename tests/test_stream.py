@@ -57,7 +57,7 @@ def test_streamed_frames_equal_offline_behind_watermark(seed, form, onset_only, 
     t = np.concatenate(emitted_t)
     expected = synthesize(model, events, t)
     np.testing.assert_allclose(np.concatenate(emitted_w), expected, atol=1e-9)
-    assert stream.active <= 40
+    assert stream.active <= stream.capacity
 
 
 def test_memory_stays_bounded_over_a_long_stream(rng):
@@ -71,7 +71,7 @@ def test_memory_stays_bounded_over_a_long_stream(rng):
         t += duration
         stream.frame(t - 0.5)
         most = max(most, stream.active)
-    assert most < 40
+    assert most <= 33  # pruned in batches at half the capacity
     assert stream.stats["dropped_overflow"] == 0
 
 
@@ -137,13 +137,13 @@ def test_going_back_in_time_strict_and_lenient(rng):
 
 def test_frames_before_retained_window(rng):
     model = random_model(rng)
-    stream = StreamingEvaluator(model)
+    stream = StreamingEvaluator(model, capacity=64)
     for i in range(50):
         stream.push(E("AA", i * 0.1, i * 0.1 + 0.1))
     stream.frame(4.0)
     with pytest.raises(EventError, match="retained window"):
         stream.frame(0.1)
-    lenient = StreamingEvaluator(model, strict=False)
+    lenient = StreamingEvaluator(model, strict=False, capacity=64)
     for i in range(50):
         lenient.push(E("AA", i * 0.1, i * 0.1 + 0.1))
     lenient.frame(4.0)
