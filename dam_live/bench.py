@@ -19,21 +19,9 @@ import numpy as np
 from .events import PhonemeEvent
 from .model import DamModel, default_fallbacks, load_default_model
 from .phonemes import PHONEMES
+from .retarget import ARKIT_NAMES as ARKIT_52
 
 __all__ = ["synthetic_model", "speech_events", "run_core_benchmarks", "ARKIT_52"]
-
-# The 52 ARKit blend shapes (Live Link order).
-ARKIT_52 = (
-    "EyeBlinkLeft EyeLookDownLeft EyeLookInLeft EyeLookOutLeft EyeLookUpLeft EyeSquintLeft EyeWideLeft "
-    "EyeBlinkRight EyeLookDownRight EyeLookInRight EyeLookOutRight EyeLookUpRight EyeSquintRight EyeWideRight "
-    "JawForward JawLeft JawRight JawOpen MouthClose MouthFunnel MouthPucker MouthLeft MouthRight "
-    "MouthSmileLeft MouthSmileRight MouthFrownLeft MouthFrownRight MouthDimpleLeft MouthDimpleRight "
-    "MouthStretchLeft MouthStretchRight MouthRollLower MouthRollUpper MouthShrugLower MouthShrugUpper "
-    "MouthPressLeft MouthPressRight MouthLowerDownLeft MouthLowerDownRight MouthUpperUpLeft MouthUpperUpRight "
-    "BrowDownLeft BrowDownRight BrowInnerUp BrowOuterUpLeft BrowOuterUpRight CheekPuff CheekSquintLeft "
-    "CheekSquintRight NoseSneerLeft NoseSneerRight TongueOut"
-).split()
-
 
 def synthetic_model(*, n_channels: int = 52, order: int = 3, seed: int = 0) -> DamModel:
     """A random full-size model (40 classes, ARKit channel names) for timing."""

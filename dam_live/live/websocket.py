@@ -1,0 +1,625 @@
+"""WebSocket frame server (asyncio, websockets >= 13 ``websockets.asyncio``).
+
+:class:`FrameServer` broadcasts frames to any number of clients and hands
+their inbound messages to a hook supplied by the runner. It only moves
+messages: the runner encodes frames with :mod:`dam_live.wire.frames` and
+calls :meth:`FrameServer.publish`.
+
+Slow clients
+    Each client has a one-frame slot and a writer task. :meth:`publish`
+    overwrites the slot (counting the frame it replaces as ``dropped``) and
+    wakes the writer; the writer sends whatever is newest. A client that
+    stops reading therefore costs at most one frame, the websockets write
+    buffer (*write_limit*) and the kernel's socket buffer -- never a growing
+    queue -- and does not delay anyone else; one that makes no progress
+    for *stall_timeout* seconds is disconnected. Control messages (welcome,
+    channels, replies, errors) go through a short per-client queue sent
+    before the next frame; when it is full, messages are dropped and
+    counted.
+
+Connecting
+    ``ws://127.0.0.1:8765/?token=SECRET&format=binary``. With a *token*
+    configured, a client authenticates either with ``?token=`` (a wrong one
+    is refused with HTTP 401) or with its first message
+    ``{"type": "hello", "token": "SECRET", "format": "json"}`` within
+    *hello_timeout* seconds (else an error message and close code 1008).
+    ``format`` is ``"json"`` (default) or ``"binary"`` and chooses which
+    frame payload the client gets; a later hello may change it. On
+    authentication the server sends ``{"type": "welcome", "client": id,
+    "format": ...}`` and then the current channels message, if any.
+    Beyond *max_clients*, handshakes get HTTP 503.
+
+Inbound messages
+    Every text message must be a JSON object. ``hello`` is handled here;
+    everything else goes to ``on_message(client_id, text)``, whose returned
+    strings are sent back to that client. Bad JSON, non-objects, binary
+    messages, messages over *max_message_size* bytes and hook exceptions are
+    answered with ``{"type": "error", "code": ..., "message": ...}``;
+    messages above the per-client *inbound_rate* (token bucket) are dropped
+    and counted, with at most one ``rate_limited`` error per second;
+    messages over the hard limit (4 x *max_message_size*) make websockets
+    close the connection with code 1009. Nothing a client sends stops the
+    server.
+
+Counters (:meth:`FrameServer.stats`): ``sent``, ``dropped`` (outbound frames
+replaced before sending, plus control messages that did not fit),
+``clients``, ``errors`` (malformed inbound, hook failures), ``rejected``
+(refused connections), ``inbound``, ``inbound_dropped`` and ``stalled``
+(clients disconnected after *stall_timeout* seconds without reading).
+
+All methods must be called from the event loop's thread, except
+:meth:`FrameServer.publish_threadsafe`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import inspect
+import json
+import logging
+import time
+from collections import deque
+from http import HTTPStatus
+from typing import Any, Awaitable, Callable, Iterable
+from urllib.parse import parse_qs, urlsplit
+
+from ..errors import ConfigError
+from ..wire.frames import HELLO_TYPE, encode_error, encode_welcome
+
+__all__ = [
+    "DEFAULT_PORT",
+    "FORMATS",
+    "CLOSE_POLICY_VIOLATION",
+    "CLOSE_TRY_AGAIN_LATER",
+    "MessageHook",
+    "FrameServer",
+]
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_PORT = 8765
+#: Frame payload formats a client may choose.
+FORMATS = ("json", "binary")
+CLOSE_POLICY_VIOLATION = 1008
+CLOSE_TRY_AGAIN_LATER = 1013
+#: Frames larger than this multiple of max_message_size close the connection.
+_HARD_LIMIT_FACTOR = 4
+_RATE_ERROR_INTERVAL = 1.0  # seconds between "rate_limited" replies to one client
+
+MessageHook = Callable[[int, str], "Iterable[str] | Awaitable[Iterable[str]] | None"]
+
+
+class _Client:
+    """Per-connection state: the latest-frame slot and the control queue."""
+
+    __slots__ = (
+        "id", "ws", "format", "authenticated", "frame", "control", "wake",
+        "tokens", "refilled", "rate_error_at",
+    )  # fmt: skip
+
+    def __init__(self, client_id: int, ws: Any, fmt: str, burst: float, now: float) -> None:
+        self.id = client_id
+        self.ws = ws
+        self.format = fmt
+        self.authenticated = False
+        self.frame: str | bytes | None = None
+        self.control: deque[str] = deque()
+        self.wake = asyncio.Event()
+        self.tokens = burst
+        self.refilled = now
+        self.rate_error_at = -float("inf")
+
+
+class FrameServer:
+    """Broadcasts frames over WebSocket and relays inbound messages.
+
+    Parameters
+    ----------
+    host : str, default "127.0.0.1"
+        Interface to bind; loopback only unless changed.
+    port : int, default 8765
+        0 picks a free port (read :attr:`port` after :meth:`start`).
+    token : str, optional
+        Shared secret clients must present (``?token=`` or hello).
+    on_message : callable, optional
+        ``on_message(client_id, text) -> list[str]`` for inbound JSON object
+        messages other than hello; may be a coroutine function. Its replies
+        are sent to that client. Without it, such messages get an
+        ``unsupported`` error.
+    max_message_size : int, default 65536
+        Inbound messages above this many bytes get a ``too_large`` error.
+    max_clients : int, default 8
+    inbound_rate : float or None, default 20.0
+        Inbound messages per second per client (token bucket); None: no limit.
+    inbound_burst : float, optional
+        Bucket size; defaults to ``max(1, inbound_rate)``.
+    hello_timeout : float, default 5.0
+        Seconds a client has to authenticate by hello when a token is set.
+    max_pending_messages : int, default 64
+        Control messages queued per client before new ones are dropped.
+    default_format : {"json", "binary"}, default "json"
+    write_limit : int, default 32768
+        websockets' write-buffer high-water mark per client, bytes.
+    compression : str or None, default None
+        ``"deflate"`` to enable permessage-deflate (costs CPU per frame).
+    ping_interval : float or None, default 20.0
+    close_timeout : float, default 2.0
+        Seconds to wait for a closing handshake before aborting.
+    stall_timeout : float or None, default 10.0
+        A client on which one send makes no progress for this long (it has
+        stopped reading and its buffers are full) is disconnected, so dead
+        clients do not hold a *max_clients* place forever (websockets'
+        keepalive cannot detect them: its pings wait behind the full
+        buffer). None: never.
+    clock : callable, default time.monotonic
+        Seconds; for the inbound rate limit (injected in tests).
+    """
+
+    def __init__(
+        self,
+        *,
+        host: str = "127.0.0.1",
+        port: int = DEFAULT_PORT,
+        token: str | None = None,
+        on_message: MessageHook | None = None,
+        max_message_size: int = 65536,
+        max_clients: int = 8,
+        inbound_rate: float | None = 20.0,
+        inbound_burst: float | None = None,
+        hello_timeout: float = 5.0,
+        max_pending_messages: int = 64,
+        default_format: str = "json",
+        write_limit: int = 32768,
+        compression: str | None = None,
+        ping_interval: float | None = 20.0,
+        close_timeout: float = 2.0,
+        stall_timeout: float | None = 10.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if default_format not in FORMATS:
+            raise ConfigError(f"default_format must be one of {FORMATS}, got {default_format!r}")
+        for name, value in (
+            ("max_message_size", max_message_size),
+            ("max_clients", max_clients),
+            ("max_pending_messages", max_pending_messages),
+            ("write_limit", write_limit),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+        if inbound_rate is not None and not inbound_rate > 0:
+            raise ConfigError(f"inbound_rate must be positive or None, got {inbound_rate!r}")
+        if token is not None and (not isinstance(token, str) or not token):
+            raise ConfigError("token must be a non-empty string or None")
+        self.host = host
+        self.requested_port = port
+        self.token = token
+        self.on_message = on_message
+        self.max_message_size = max_message_size
+        self.max_clients = max_clients
+        self.inbound_rate = inbound_rate
+        self.inbound_burst = (
+            float(inbound_burst) if inbound_burst is not None
+            else max(1.0, float(inbound_rate or 1.0))
+        )  # fmt: skip
+        self.hello_timeout = hello_timeout
+        self.max_pending_messages = max_pending_messages
+        self.default_format = default_format
+        self.write_limit = write_limit
+        self.compression = compression
+        self.ping_interval = ping_interval
+        self.close_timeout = close_timeout
+        self.stall_timeout = stall_timeout
+        self._clock = clock
+        self._clients: dict[int, _Client] = {}
+        self._next_id = 1
+        self._server: Any = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._channels_message: str | None = None
+        self._tasks: set[asyncio.Task] = set()
+        self.sent = 0
+        self.dropped = 0
+        self.errors = 0
+        self.rejected = 0
+        self.inbound = 0
+        self.inbound_dropped = 0
+        self.stalled = 0
+
+    # --- life cycle ---------------------------------------------------------
+
+    async def start(self) -> None:
+        """Bind and start accepting connections."""
+        from websockets.asyncio.server import serve
+
+        self._loop = asyncio.get_running_loop()
+        self._server = await serve(
+            self._handle,
+            self.host,
+            self.requested_port,
+            process_request=self._process_request,
+            max_size=self.max_message_size * _HARD_LIMIT_FACTOR,
+            write_limit=self.write_limit,
+            compression=self.compression,
+            ping_interval=self.ping_interval,
+            close_timeout=self.close_timeout,
+        )
+        logger.info("WebSocket frame server on ws://%s:%d/", self.host, self.port)
+
+    async def stop(self) -> None:
+        """Close all connections and the listening socket.
+
+        Clients that stopped reading cannot take part in a closing handshake
+        (the close frame waits behind their full buffer): they are aborted,
+        so this returns within about *close_timeout* seconds.
+        """
+        server, self._server = self._server, None
+        if server is not None:
+            for client in list(self._clients.values()):
+                if self._buffered(client) >= self.write_limit:
+                    self._abort(client)
+            server.close()
+            try:
+                await asyncio.wait_for(server.wait_closed(), self.close_timeout + 1.0)
+            except asyncio.TimeoutError:
+                for client in list(self._clients.values()):
+                    self._abort(client)
+                try:
+                    await asyncio.wait_for(server.wait_closed(), self.close_timeout + 1.0)
+                except asyncio.TimeoutError:
+                    logger.error("WebSocket server did not close in time; giving up on it")
+        for task in list(self._tasks):
+            task.cancel()
+
+    async def __aenter__(self) -> "FrameServer":
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    @property
+    def port(self) -> int:
+        """The bound port (the requested one until :meth:`start`)."""
+        if self._server is None or not self._server.sockets:
+            return self.requested_port
+        return self._server.sockets[0].getsockname()[1]
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{host}:{self.port}/"
+
+    # --- outbound -----------------------------------------------------------
+
+    def publish(self, *, json_text: str | None = None, binary: bytes | None = None) -> int:
+        """Offer one frame to every authenticated client.
+
+        Each client gets the payload of its format (*json_text* or *binary*);
+        a client whose format has no payload here gets nothing. A frame still
+        waiting in a client's slot is replaced and counted as dropped.
+
+        Returns
+        -------
+        int
+            Number of clients the frame was queued for.
+        """
+        queued = 0
+        for client in self._clients.values():
+            if not client.authenticated:
+                continue
+            payload = binary if client.format == "binary" else json_text
+            if payload is None:
+                continue
+            if client.frame is not None:
+                self.dropped += 1
+            client.frame = payload
+            client.wake.set()
+            queued += 1
+        return queued
+
+    def publish_threadsafe(
+        self, *, json_text: str | None = None, binary: bytes | None = None
+    ) -> None:
+        """:meth:`publish` from another thread (scheduled on the server's loop)."""
+        if self._loop is None:
+            return
+        self._loop.call_soon_threadsafe(lambda: self.publish(json_text=json_text, binary=binary))
+
+    def formats_in_use(self) -> set[str]:
+        """Formats of authenticated clients: encode only what someone reads."""
+        return {c.format for c in self._clients.values() if c.authenticated}
+
+    def set_channels_message(self, text: str) -> None:
+        """Set the channels message: sent now to every client and to each new one."""
+        self._channels_message = text
+        self.broadcast_message(text)
+
+    def send_to(self, client_id: int, text: str) -> bool:
+        """Queue a control message for one client; False if unknown or queue full."""
+        client = self._clients.get(client_id)
+        return client is not None and self._queue(client, text)
+
+    def broadcast_message(self, text: str) -> int:
+        """Queue a control message for every authenticated client."""
+        return sum(self._queue(c, text) for c in list(self._clients.values()) if c.authenticated)
+
+    def _queue(self, client: _Client, text: str) -> bool:
+        if len(client.control) >= self.max_pending_messages:
+            self.dropped += 1
+            return False
+        client.control.append(text)
+        client.wake.set()
+        return True
+
+    async def _writer(self, client: _Client) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            while True:
+                await client.wake.wait()
+                client.wake.clear()
+                while client.control:
+                    await self._send(client, client.control.popleft())
+                frame, client.frame = client.frame, None
+                if frame is not None:
+                    await self._send(client, frame)
+        except ConnectionClosed:
+            pass
+        except asyncio.TimeoutError:
+            self.stalled += 1
+            logger.warning(
+                "client %d read nothing for %g s; disconnecting it", client.id, self.stall_timeout
+            )
+            self._abort(client)
+        except Exception:  # a bug, but must not kill the server
+            self.errors += 1
+            logger.exception("writer for client %d failed", client.id)
+
+    async def _send(self, client: _Client, message: str | bytes) -> None:
+        if self.stall_timeout is None:
+            await client.ws.send(message)
+        else:
+            # Cancelling only interrupts the drain: the frame is already in
+            # the transport buffer, and the connection is aborted next.
+            await asyncio.wait_for(client.ws.send(message), self.stall_timeout)
+        self.sent += 1
+
+    @staticmethod
+    def _buffered(client: _Client) -> int:
+        transport = getattr(client.ws, "transport", None)
+        return transport.get_write_buffer_size() if transport is not None else 0
+
+    @staticmethod
+    def _abort(client: _Client) -> None:
+        transport = getattr(client.ws, "transport", None)
+        if transport is not None:
+            transport.abort()
+
+    # --- connections --------------------------------------------------------
+
+    def _token_ok(self, offered: object) -> bool:
+        return (
+            self.token is not None
+            and isinstance(offered, str)
+            and hmac.compare_digest(offered.encode("utf-8"), self.token.encode("utf-8"))
+        )
+
+    @staticmethod
+    def _query(path: str) -> dict[str, str]:
+        return {k: v[-1] for k, v in parse_qs(urlsplit(path).query).items()}
+
+    def _process_request(self, connection: Any, request: Any) -> Any:
+        query = self._query(request.path)
+        if self.token is not None and "token" in query and not self._token_ok(query["token"]):
+            self.rejected += 1
+            return connection.respond(HTTPStatus.UNAUTHORIZED, "bad token\n")
+        if len(self._clients) >= self.max_clients:
+            self.rejected += 1
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "too many clients\n")
+        return None
+
+    async def _handle(self, ws: Any) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        if len(self._clients) >= self.max_clients:  # lost a handshake race
+            self.rejected += 1
+            await ws.close(CLOSE_TRY_AGAIN_LATER, "too many clients")
+            return
+        query = self._query(ws.request.path)
+        fmt = query.get("format", self.default_format)
+        client = _Client(
+            self._next_id,
+            ws,
+            fmt if fmt in FORMATS else self.default_format,
+            self.inbound_burst,
+            self._clock(),
+        )
+        self._next_id += 1
+        self._clients[client.id] = client
+        writer = asyncio.create_task(self._writer(client))
+        try:
+            if fmt not in FORMATS:
+                self._queue(client, encode_error("bad_format", f"format must be one of {FORMATS}"))
+            if self.token is None or self._token_ok(query.get("token")):
+                self._authenticate(client)
+            elif not await self._await_hello(client):
+                return
+            async for message in ws:
+                try:
+                    self._on_inbound(client, message)
+                except Exception:  # a bug in our handling must not end the connection
+                    self.errors += 1
+                    logger.exception("handling a message from client %d failed", client.id)
+        except ConnectionClosed:
+            pass
+        finally:
+            self._clients.pop(client.id, None)
+            writer.cancel()
+
+    def _authenticate(self, client: _Client) -> None:
+        client.authenticated = True
+        self._queue(client, encode_welcome(client.id, format=client.format))
+        if self._channels_message is not None:
+            self._queue(client, self._channels_message)
+
+    async def _refuse(self, client: _Client, code: str, message: str) -> None:
+        self.rejected += 1
+        await client.ws.send(encode_error(code, message))
+        await client.ws.close(CLOSE_POLICY_VIOLATION, code)
+
+    async def _await_hello(self, client: _Client) -> bool:
+        try:
+            first = await asyncio.wait_for(client.ws.recv(), self.hello_timeout)
+        except asyncio.TimeoutError:
+            await self._refuse(client, "unauthorized", "no hello with a token in time")
+            return False
+        self.inbound += 1
+        data = self._parse(first)
+        if data is None or data.get("type") != HELLO_TYPE or not self._token_ok(data.get("token")):
+            await self._refuse(
+                client,
+                "unauthorized",
+                'send {"type":"hello","token":...} with the right token first',
+            )
+            return False
+        self._apply_hello_format(client, data)
+        self._authenticate(client)
+        return True
+
+    # --- inbound ------------------------------------------------------------
+
+    def _allow(self, client: _Client) -> bool:
+        if self.inbound_rate is None:
+            return True
+        now = self._clock()
+        client.tokens = min(
+            self.inbound_burst, client.tokens + (now - client.refilled) * self.inbound_rate
+        )
+        client.refilled = now
+        if client.tokens >= 1.0:
+            client.tokens -= 1.0
+            return True
+        if now - client.rate_error_at >= _RATE_ERROR_INTERVAL:
+            client.rate_error_at = now
+            self._queue(
+                client,
+                encode_error(
+                    "rate_limited", f"more than {self.inbound_rate:g} messages/s; dropped"
+                ),
+            )
+        return False
+
+    @staticmethod
+    def _parse(message: str | bytes) -> dict | None:
+        if not isinstance(message, str):
+            return None
+        try:
+            data = json.loads(message)
+        except ValueError:
+            return None
+        return data if isinstance(data, dict) else None
+
+    def _reply_error(self, client: _Client, code: str, message: str) -> None:
+        self.errors += 1
+        self._queue(client, encode_error(code, message))
+
+    def _apply_hello_format(self, client: _Client, data: dict) -> None:
+        fmt = data.get("format")
+        if fmt is None:
+            return
+        if fmt in FORMATS:
+            client.format = fmt
+        else:
+            self._reply_error(client, "bad_format", f"format must be one of {FORMATS}")
+
+    def _on_inbound(self, client: _Client, message: str | bytes) -> None:
+        self.inbound += 1
+        if not self._allow(client):
+            self.inbound_dropped += 1
+            return
+        if not isinstance(message, str):
+            self.inbound_dropped += 1
+            self._reply_error(client, "binary_not_accepted", "send JSON text messages")
+            return
+        if len(message) > self.max_message_size or (
+            4 * len(message) > self.max_message_size
+            and len(message.encode("utf-8")) > self.max_message_size
+        ):
+            self.inbound_dropped += 1
+            self._reply_error(
+                client, "too_large", f"messages are limited to {self.max_message_size} bytes"
+            )
+            return
+        try:
+            data = json.loads(message)
+        except ValueError as error:
+            self._reply_error(client, "bad_json", f"not JSON: {error}")
+            return
+        if not isinstance(data, dict):
+            self._reply_error(client, "bad_message", "a message must be a JSON object")
+            return
+        if data.get("type") == HELLO_TYPE:
+            self._apply_hello_format(client, data)
+            self._queue(client, encode_welcome(client.id, format=client.format))
+            return
+        if self.on_message is None:
+            self._reply_error(client, "unsupported", "this server takes no messages")
+            return
+        try:
+            result = self.on_message(client.id, message)
+        except Exception as error:
+            self._hook_failed(client, error)
+            return
+        if inspect.isawaitable(result):
+            task = asyncio.ensure_future(self._await_replies(client, result))
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
+        else:
+            self._send_replies(client, result)
+
+    async def _await_replies(self, client: _Client, pending: Awaitable) -> None:
+        try:
+            result = await pending
+        except Exception as error:
+            self._hook_failed(client, error)
+            return
+        self._send_replies(client, result)
+
+    def _hook_failed(self, client: _Client, error: Exception) -> None:
+        logger.error("on_message hook failed for client %d", client.id, exc_info=error)
+        self._reply_error(client, "internal", f"message handler failed: {type(error).__name__}")
+
+    def _send_replies(self, client: _Client, replies: Iterable[str] | None) -> None:
+        for reply in replies or ():
+            if isinstance(reply, str):
+                self._queue(client, reply)
+            else:
+                self.errors += 1
+                logger.error("on_message returned a non-string reply %r; not sent", reply)
+
+    # --- introspection ------------------------------------------------------
+
+    def client_ids(self) -> list[int]:
+        """Ids of connected clients (authenticated or not)."""
+        return list(self._clients)
+
+    def pending_bytes(self, client_id: int) -> int:
+        """Bytes held for one client: write buffer, frame slot and queue."""
+        client = self._clients.get(client_id)
+        if client is None:
+            return 0
+        slot = len(client.frame) if client.frame is not None else 0
+        return self._buffered(client) + slot + sum(len(m) for m in client.control)
+
+    def stats(self) -> dict[str, int]:
+        """Counters for the runner (see the module docstring)."""
+        return {
+            "sent": self.sent,
+            "dropped": self.dropped,
+            "clients": len(self._clients),
+            "errors": self.errors,
+            "rejected": self.rejected,
+            "inbound": self.inbound,
+            "inbound_dropped": self.inbound_dropped,
+            "stalled": self.stalled,
+        }

@@ -1,0 +1,376 @@
+"""WebSocket frame server against real websockets clients on loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+
+import numpy as np
+import pytest
+from websockets.asyncio.client import connect
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+from dam_live.errors import ConfigError
+from dam_live.live.websocket import FrameServer
+from dam_live.wire.frames import (
+    decode_binary_frame,
+    decode_channels_message,
+    decode_json_frame,
+    encode_binary_frame,
+    encode_channels_message,
+    encode_json_frame,
+)
+
+pytestmark = [pytest.mark.network, pytest.mark.timeout(60)]
+
+WAIT = 5.0  # seconds any single wait may take
+NAMES = ["JawOpen", "MouthClose", "MouthFunnel"]
+
+
+def run(coro):
+    async def bounded():
+        return await asyncio.wait_for(coro, 30)
+
+    return asyncio.run(bounded())
+
+
+def echo(client_id, text):
+    return [json.dumps({"type": "echo", "client": client_id, "text": text})]
+
+
+async def recv(ws):
+    return await asyncio.wait_for(ws.recv(), WAIT)
+
+
+async def recv_json(ws):
+    return json.loads(await recv(ws))
+
+
+async def welcome(ws):
+    message = await recv_json(ws)
+    assert message["type"] == "welcome"
+    return message
+
+
+def server(**kwargs):
+    kwargs.setdefault("port", 0)
+    kwargs.setdefault("ping_interval", None)
+    kwargs.setdefault("close_timeout", 1.0)
+    return FrameServer(**kwargs)
+
+
+async def until(predicate, deadline=WAIT):
+    end = asyncio.get_running_loop().time() + deadline
+    while not predicate():
+        if asyncio.get_running_loop().time() > end:
+            raise AssertionError("condition not reached in time")
+        await asyncio.sleep(0.01)
+
+
+def test_json_and_binary_frames_reach_clients():
+    async def scenario():
+        async with server(on_message=echo) as srv:
+            assert srv.host == "127.0.0.1"
+            srv.set_channels_message(encode_channels_message(NAMES, stream="main"))
+            async with connect(srv.url) as js, connect(srv.url + "?format=binary") as bn:
+                assert (await welcome(js))["format"] == "json"
+                assert (await welcome(bn))["format"] == "binary"
+                assert decode_channels_message(await recv(js)) == ("main", tuple(NAMES))
+                assert decode_channels_message(await recv(bn))[1] == tuple(NAMES)
+                assert srv.formats_in_use() == {"json", "binary"}
+                values = np.array([0.5, 0.25, 1.0])
+                queued = srv.publish(
+                    json_text=encode_json_frame(NAMES, values, stream="main", t=0.5, seq=1),
+                    binary=encode_binary_frame(values, t=0.5, seq=1),
+                )
+                assert queued == 2
+                frame = decode_json_frame(await recv(js))
+                assert (frame.seq, frame.t, frame.weights) == (
+                    1, 0.5, {"JawOpen": 0.5, "MouthClose": 0.25, "MouthFunnel": 1.0},
+                )  # fmt: skip
+                binary = decode_binary_frame(await recv(bn))
+                assert binary.seq == 1 and binary.t == 0.5
+                np.testing.assert_array_equal(binary.values, values)
+                # a channel change reaches connected clients
+                srv.set_channels_message(encode_channels_message(NAMES[:1], stream="main"))
+                assert decode_channels_message(await recv(js))[1] == ("JawOpen",)
+            await until(lambda: srv.stats()["clients"] == 0)
+            stats = srv.stats()
+            assert stats["sent"] == 8 and stats["errors"] == 0  # 4 messages to each client
+
+    run(scenario())
+
+
+def test_hello_switches_format_and_hook_replies():
+    async def scenario():
+        async with server(on_message=echo) as srv:
+            async with connect(srv.url) as ws:
+                first = await welcome(ws)
+                await ws.send(json.dumps({"type": "hello", "format": "binary"}))
+                assert (await recv_json(ws)) == {
+                    "type": "welcome", "client": first["client"], "format": "binary",
+                }  # fmt: skip
+                srv.publish(json_text="{}", binary=encode_binary_frame([0.5], t=0.0, seq=9))
+                assert decode_binary_frame(await recv(ws)).seq == 9
+                await ws.send('{"type":"say","text":"hi"}')
+                reply = await recv_json(ws)
+                assert reply == {"type": "echo", "client": first["client"],
+                                 "text": '{"type":"say","text":"hi"}'}  # fmt: skip
+                assert srv.send_to(first["client"], '{"type":"note"}')
+                assert (await recv_json(ws))["type"] == "note"
+                assert not srv.send_to(12345, "{}")
+
+    run(scenario())
+
+
+def test_async_hook():
+    async def hook(client_id, text):
+        await asyncio.sleep(0.01)
+        return [text.upper()]
+
+    async def scenario():
+        async with server(on_message=hook) as srv:
+            async with connect(srv.url) as ws:
+                await welcome(ws)
+                await ws.send('{"a":"b"}')
+                assert await recv(ws) == '{"A":"B"}'
+
+    run(scenario())
+
+
+def test_token_in_query_string():
+    async def scenario():
+        async with server(token="s3cret") as srv:
+            with pytest.raises(InvalidStatus) as info:
+                async with connect(srv.url + "?token=wrong", open_timeout=WAIT):
+                    pass
+            assert info.value.response.status_code == 401
+            async with connect(srv.url + "?token=s3cret") as ws:
+                await welcome(ws)
+            assert srv.stats()["rejected"] == 1
+
+    run(scenario())
+
+
+def test_token_in_hello_message():
+    async def scenario():
+        async with server(token="s3cret", hello_timeout=0.5) as srv:
+            async with connect(srv.url) as ws:
+                srv.publish(json_text="{}")  # not authenticated yet: not sent
+                await ws.send(json.dumps({"type": "hello", "token": "s3cret", "format": "json"}))
+                await welcome(ws)
+                srv.publish(json_text='{"type":"frame"}')
+                assert (await recv_json(ws))["type"] == "frame"
+            async with connect(srv.url) as ws:
+                await ws.send(json.dumps({"type": "hello", "token": "nope"}))
+                error = await recv_json(ws)
+                assert (error["type"], error["code"]) == ("error", "unauthorized")
+                await asyncio.wait_for(ws.wait_closed(), WAIT)
+                assert ws.close_code == 1008
+            async with connect(srv.url) as ws:  # says nothing: timed out
+                assert (await recv_json(ws))["code"] == "unauthorized"
+                await asyncio.wait_for(ws.wait_closed(), WAIT)
+                assert ws.close_code == 1008
+            assert srv.stats()["rejected"] == 2
+
+    run(scenario())
+
+
+def test_malformed_messages_are_answered_and_the_server_survives():
+    def fragile(client_id, text):
+        if "boom" in text:
+            raise RuntimeError("handler bug")
+        return echo(client_id, text)
+
+    async def scenario():
+        async with server(on_message=fragile, max_message_size=1024) as srv:
+            async with connect(srv.url) as ws:
+                await welcome(ws)
+                cases = [
+                    ("{not json", "bad_json"),
+                    ("[1, 2]", "bad_message"),
+                    (b"\x00\x01", "binary_not_accepted"),
+                    ('{"boom": 1}', "internal"),
+                    ('{"pad":"' + "x" * 2000 + '"}', "too_large"),
+                    ('{"pad":"' + "é" * 600 + '"}', "too_large"),  # 600 chars, 1200 bytes
+                ]
+                for message, code in cases:
+                    await ws.send(message)
+                    reply = await recv_json(ws)
+                    assert (reply["type"], reply["code"]) == ("error", code), message[:20]
+                await ws.send('{"ok": true}')
+                assert (await recv_json(ws))["type"] == "echo"
+                stats = srv.stats()
+                assert stats["errors"] == 6 and stats["inbound_dropped"] == 3
+                # far beyond the hard limit: websockets closes with 1009
+                await ws.send("x" * 5000)
+                with pytest.raises(ConnectionClosed):
+                    await recv(ws)
+                assert ws.close_code == 1009
+            async with connect(srv.url) as ws:  # still serving
+                await welcome(ws)
+                await ws.send('{"ok": 2}')
+                assert (await recv_json(ws))["type"] == "echo"
+
+    run(scenario())
+
+
+def test_no_hook_means_unsupported():
+    async def scenario():
+        async with server() as srv:
+            async with connect(srv.url) as ws:
+                await welcome(ws)
+                await ws.send('{"type":"say"}')
+                assert (await recv_json(ws))["code"] == "unsupported"
+
+    run(scenario())
+
+
+def test_max_clients():
+    async def scenario():
+        async with server(max_clients=2) as srv:
+            a = await connect(srv.url)
+            b = await connect(srv.url)
+            await welcome(a)
+            await welcome(b)
+            with pytest.raises(InvalidStatus) as info:
+                async with connect(srv.url, open_timeout=WAIT):
+                    pass
+            assert info.value.response.status_code == 503
+            assert srv.stats()["rejected"] == 1 and srv.stats()["clients"] == 2
+            await a.close()
+            await until(lambda: srv.stats()["clients"] == 1)
+            async with connect(srv.url) as c:
+                await welcome(c)
+            await b.close()
+
+    run(scenario())
+
+
+def test_inbound_rate_limit_with_a_manual_clock():
+    clock = {"now": 0.0}
+
+    async def scenario():
+        async with server(
+            on_message=echo, inbound_rate=5.0, inbound_burst=5, clock=lambda: clock["now"]
+        ) as srv:
+            async with connect(srv.url) as ws:
+                await welcome(ws)
+                for k in range(20):
+                    await ws.send(json.dumps({"k": k}))
+                await until(lambda: srv.stats()["inbound"] == 20)
+                clock["now"] += 1.0  # refills the bucket
+                await ws.send('{"marker": true}')
+                replies = []
+                while True:
+                    reply = await recv_json(ws)
+                    replies.append(reply)
+                    if reply.get("type") == "echo" and "marker" in reply["text"]:
+                        break
+            echoes = [r for r in replies if r["type"] == "echo"]
+            errors = [r for r in replies if r["type"] == "error"]
+            assert [json.loads(r["text"]) for r in echoes[:5]] == [{"k": k} for k in range(5)]
+            assert len(echoes) == 6  # five from the burst, then the marker
+            assert [e["code"] for e in errors] == ["rate_limited"]  # once, not 15 times
+            assert srv.stats()["inbound_dropped"] == 15
+
+    run(scenario())
+
+
+async def raw_non_reading_client(port):
+    """A TCP client that completes the WebSocket handshake and then never reads."""
+    loop = asyncio.get_running_loop()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.setblocking(False)
+    await asyncio.wait_for(loop.sock_connect(sock, ("127.0.0.1", port)), WAIT)
+    request = (
+        f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
+        "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+        "Sec-WebSocket-Version: 13\r\n\r\n"
+    )
+    await loop.sock_sendall(sock, request.encode())
+    response = b""
+    while b"\r\n\r\n" not in response:
+        chunk = await asyncio.wait_for(loop.sock_recv(sock, 1), WAIT)  # byte by byte: no over-read
+        assert chunk, "server closed during handshake"
+        response += chunk
+    assert response.startswith(b"HTTP/1.1 101")
+    return sock
+
+
+def test_slow_client_gets_latest_frame_and_bounded_memory():
+    write_limit = 16384
+
+    async def scenario():
+        srv = server(write_limit=write_limit, stall_timeout=None)
+        async with srv:
+            slow = await raw_non_reading_client(srv.port)
+            await until(lambda: len(srv.client_ids()) == 1)
+            (slow_id,) = srv.client_ids()
+            async with connect(srv.url, max_size=2**20) as fast:
+                await welcome(fast)
+                names = [f"Channel{i:03d}" for i in range(300)]
+                values = np.full(300, 0.5)
+                frame_size = len(encode_json_frame(names, values, stream="s", t=0.0, seq=0))
+                total_frames = 1500  # ~10 MB offered to the slow client
+                last_seen = -1
+                peak = 0
+
+                async def read_fast():
+                    nonlocal last_seen
+                    while last_seen < total_frames - 1:
+                        message = json.loads(await recv(fast))
+                        if message.get("type") == "frame":
+                            assert message["seq"] > last_seen  # newest only, in order
+                            last_seen = message["seq"]
+
+                reader = asyncio.create_task(read_fast())
+                for seq in range(total_frames):
+                    srv.publish(json_text=encode_json_frame(names, values, stream="s", t=seq / 60, seq=seq))
+                    peak = max(peak, srv.pending_bytes(slow_id))
+                    await asyncio.sleep(0)
+                await asyncio.wait_for(reader, 20)
+                assert last_seen == total_frames - 1  # the fast client is not held back
+                stats = srv.stats()
+                assert stats["dropped"] > total_frames // 2  # the slow client's frames
+                # bounded: write buffer (high-water mark plus one frame) and one slot
+                assert peak <= write_limit + 2 * frame_size + 4096
+                assert srv.pending_bytes(slow_id) <= write_limit + 2 * frame_size + 4096
+            # leaving the block stops the server with the stuck client still
+            # connected: stop() must abort it rather than wait forever
+        assert srv.stats()["clients"] == 0
+        slow.close()
+
+    run(scenario())
+
+
+def test_stalled_client_is_disconnected():
+    async def scenario():
+        async with server(write_limit=4096, stall_timeout=0.5) as srv:
+            slow = await raw_non_reading_client(srv.port)
+            await until(lambda: srv.stats()["clients"] == 1)
+            frame = "x" * 20000
+            end = asyncio.get_running_loop().time() + 20
+            while srv.stats()["clients"] and asyncio.get_running_loop().time() < end:
+                srv.publish(json_text=frame)
+                await asyncio.sleep(0.005)
+            assert srv.stats()["clients"] == 0
+            assert srv.stats()["stalled"] == 1
+            slow.close()
+            async with connect(srv.url) as ws:  # the place is free again
+                await welcome(ws)
+
+    run(scenario())
+
+
+def test_configuration_errors():
+    with pytest.raises(ConfigError):
+        FrameServer(default_format="xml")
+    with pytest.raises(ConfigError):
+        FrameServer(max_clients=0)
+    with pytest.raises(ConfigError):
+        FrameServer(token="")
+    with pytest.raises(ConfigError):
+        FrameServer(inbound_rate=0)
