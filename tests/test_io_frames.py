@@ -37,12 +37,12 @@ def test_format_by_extension():
 @pytest.mark.parametrize(
     "text, message",
     [
-        ("t,JawOpen\n0,1\n", "'time'"),
-        ("time,JawOpen\n0,x\n", "non-numeric"),
-        ("time,JawOpen\n0,nan\n", "NaN"),
+        ("frame,JawOpen\n0,1\n", "expected 'time'"),
+        ("time,JawOpen\n0,x\n", "line 2, column 'JawOpen': not a number"),
+        ("time,JawOpen\n0,nan\n", "value is 'nan'"),
         ("time,JawOpen\n0.1,1\n0.0,1\n", "increase"),
-        ("time,JawOpen\n", "no frames"),
-        ("time,JawOpen\n0,1,2\n", "columns"),
+        ("time,JawOpen\n", "no data rows"),
+        ("time,JawOpen\n0,1,2\n", "3 fields, the header has 2"),
     ],
 )
 def test_bad_csv(tmp_path, text, message):

@@ -10,7 +10,6 @@ The format is chosen by the file extension (``.csv``, ``.jsonl`` / ``.ndjson``
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 from pathlib import Path
@@ -85,26 +84,11 @@ def _write(handle: IO[str], times, values, channels, fmt: str, decimals: int) ->
 
 
 def read_frames_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
-    """Read a ``time,<channel>...`` CSV: returns (times (T,), values (T, C), channels)."""
-    path = Path(path)
-    try:
-        with path.open(encoding="utf-8", newline="") as handle:
-            rows = list(csv.reader(handle))
-    except OSError as error:
-        raise DataError(f"{path}: cannot read ({error.strerror})") from None
-    if not rows or not rows[0] or rows[0][0].strip().lower() != "time":
-        raise DataError(f"{path}: the first column of the header must be 'time'")
-    channels = tuple(name.strip() for name in rows[0][1:])
-    try:
-        table = np.array([[float(x) for x in row] for row in rows[1:] if row], dtype=np.float64)
-    except ValueError as error:
-        raise DataError(f"{path}: non-numeric value ({error})") from None
-    if table.size == 0:
-        raise DataError(f"{path}: no frames")
-    if table.shape[1] != len(channels) + 1:
-        raise DataError(f"{path}: rows have {table.shape[1]} columns, header has {len(channels) + 1}")
-    if not np.all(np.isfinite(table)):
-        raise DataError(f"{path}: NaN or infinite values")
-    if np.any(np.diff(table[:, 0]) <= 0):
-        raise DataError(f"{path}: times must increase")
-    return table[:, 0], table[:, 1:], channels
+    """Read a ``time,<channel>...`` CSV: returns (times (T,), values (T, C), channels).
+
+    The reader is :func:`dam_live.io.livelink.read_time_csv` (one parser for
+    every capture CSV); this name is the inverse of :func:`write_frames`.
+    """
+    from .livelink import read_time_csv
+
+    return read_time_csv(path)
