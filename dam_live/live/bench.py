@@ -1,0 +1,511 @@
+"""Live transport benchmarks over loopback (figures are printed, never asserted).
+
+:func:`run_live_benchmarks` measures, with a real :class:`LiveServer`
+running in a background thread (its own event loop, the real clock) and
+real clients on 127.0.0.1:
+
+latency
+    A WebSocket client times, on its side, (a) a phoneme that starts at the
+    time the mouth shows now (stream time minus lookahead): from sending it
+    to the first frame that differs from the rest pose, i.e. the pipeline
+    latency (waiting for the next tick, evaluation, encoding, both socket
+    hops; messages are sent at a random phase of the frame period); and
+    (b) a phoneme that starts "now" on the stream clock: from
+    sending it to the first frame whose time has reached its onset; (b)
+    minus the lookahead is what the server adds beyond the configured
+    lookahead. ``tick_due_to_client`` is a frame's arrival at the client
+    minus its tick's due time: the part that is not waiting for a tick.
+    Client and server share one process, so onsets come from the server's
+    own clock, exactly.
+jitter
+    Frame intervals at 60 fps over *jitter_s* seconds: server tick lateness
+    (handled minus due time), and arrival intervals at a WebSocket client
+    and at a VMC (UDP) receiver.
+streams
+    How many 60 fps streams one process sustains with VMC and WebSocket
+    output, every stream speaking continuously: the stream count doubles
+    (then bisects) until ticks are late: the 95th percentile of a tick's work
+    (evaluate, retarget, encode, send) exceeds the frame period, or more than
+    5 % of ticks are handled over half a frame late or skipped. A failed trial
+    is repeated once. ``per_stream_ms`` is the slope of median tick work over
+    the stream count (least squares over the trials), and
+    ``estimated_streams_at_half_cpu`` the count whose median work is half a
+    period: an estimate that the machine's noise does not move much.
+
+The clients share the process with the server (Python threads), so the
+figures are pessimistic for a server running alone.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import socket
+import threading
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["run_live_benchmarks", "main"]
+
+#: A trial sustains its stream count if 95 % of ticks finish their work within a
+#: frame period and at most this fraction of ticks is late (over half a period)
+#: or skipped. The fraction is loose because a shared machine stalls processes.
+_LATE_FRACTION = 0.05
+
+_TEXT = (
+    "The quick brown fox jumps over the lazy dog while five boxing wizards jump quickly, "
+    "and a mouth that closes on every p and b and m stays in sync."
+)
+
+
+class _ServerThread:
+    """A LiveServer with a WebSocket FrameServer on an ephemeral port, in a thread."""
+
+    def __init__(self, make_runner: Callable[[float], Any], *, on_tick: Callable | None = None) -> None:
+        self._make_runner = make_runner
+        self._on_tick = on_tick
+        self.ready = threading.Event()
+        self.error: BaseException | None = None
+        self.server: Any = None
+        self.runner: Any = None
+        self.port = 0
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.thread = threading.Thread(target=self._main, name="dam-live-bench-server", daemon=True)
+
+    def _main(self) -> None:
+        try:
+            asyncio.run(self._serve())
+        except BaseException as error:  # reported to the caller
+            self.error = error
+            self.ready.set()
+
+    async def _serve(self) -> None:
+        from .clock import MonotonicClock
+        from .config import make_frame_server
+        from .runner import LiveServer
+
+        clock = MonotonicClock()
+        self.loop = asyncio.get_running_loop()
+        self.runner = self._make_runner(clock.now())
+        ws = make_frame_server("127.0.0.1", 0, limits={"max_clients": 4, "messages_per_second": 1000})
+        self.server = LiveServer(self.runner, clock=clock, ws=ws, on_tick=self._on_tick)
+        await self.server.start()
+        self.port = ws.port
+        self.ready.set()
+        try:
+            await self.server.run()
+        finally:
+            await self.server.close()
+
+    def __enter__(self) -> "_ServerThread":
+        self.thread.start()
+        self.ready.wait(30)
+        if self.error is not None:
+            raise self.error
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.loop is not None and self.server is not None:
+            self.loop.call_soon_threadsafe(self.server.stop)
+        self.thread.join(10)
+
+
+def _percentiles(values: list[float] | np.ndarray, scale: float = 1e3) -> dict[str, float]:
+    array = np.asarray(values, dtype=np.float64) * scale
+    if array.size == 0:
+        return {"n": 0}
+    return {
+        "n": int(array.size),
+        "p50": float(np.percentile(array, 50)),
+        "p99": float(np.percentile(array, 99)),
+        "max": float(array.max()),
+        "mean": float(array.mean()),
+    }
+
+
+class _UdpCounter:
+    """Receives datagrams on a loopback port in a thread, timestamping VMC frames."""
+
+    def __init__(self, *, timestamps: bool = False) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self.port = self.sock.getsockname()[1]
+        self.timestamps = timestamps
+        self.arrivals: list[float] = []
+        self.datagrams = 0
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        apply_tail = b"/VMC/Ext/Blend/Apply"
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(65536)
+            except (socket.timeout, OSError):
+                continue
+            self.datagrams += 1
+            if self.timestamps and apply_tail in data:
+                self.arrivals.append(time.perf_counter())
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(2)
+        self.sock.close()
+
+
+def _latency_and_jitter(*, samples: int, jitter_s: float, fps: float, lookahead: float, progress) -> dict:
+    from websockets.asyncio.client import connect
+
+    from ..model import load_default_model
+    from .runner import LiveRunner, StreamSpec, VmcOutput, WebSocketOutput
+
+    from ..synth import text_to_events
+
+    model = load_default_model()
+    events = text_to_events(_TEXT, model, start=0.0)  # loads the CMU dictionary before the clock runs
+    vmc = _UdpCounter(timestamps=True)
+    lateness: list[float] = []
+
+    def make_runner(t0: float):
+        spec = StreamSpec("main", model, outputs=[WebSocketOutput(), VmcOutput(port=vmc.port)])
+        return LiveRunner([spec], t0=t0, fps=fps, lookahead=lookahead)
+
+    def on_tick(result) -> None:
+        lateness.append(result.tick.late)
+
+    results: dict[str, Any] = {}
+    with _ServerThread(make_runner, on_tick=on_tick) as server:
+        runner = server.runner
+
+        async def client() -> None:
+            async with connect(f"ws://127.0.0.1:{server.port}/", max_size=None) as ws:
+                # Skip the welcome and channels messages.
+                for _ in range(2):
+                    await ws.recv()
+                jaw = model.channels.index("JawOpen")
+                rest_jaw = float(model.rest_pose[jaw])
+
+                rng = np.random.default_rng(1359)
+                due_to_client: list[float] = []
+
+                async def sample(onset_shift: float) -> tuple[float, float]:
+                    # Wait for the mouth to be at rest, then send at a random
+                    # phase of the frame period (right after a frame arrives
+                    # would always be the worst case for the tick wait).
+                    settle = time.perf_counter() + 0.45
+                    while time.perf_counter() < settle:
+                        await ws.recv()
+                    await asyncio.sleep(float(rng.uniform(0.0, 1.0 / fps)))
+                    sent = time.monotonic()  # the server's clock: same process
+                    onset = sent - runner.t0 + onset_shift
+                    await ws.send(json.dumps({"phoneme": "AA", "start": round(onset, 6), "end": round(onset + 0.15, 6)}))
+                    got_first = got_onset = None
+                    while got_onset is None:
+                        frame = json.loads(await ws.recv())
+                        if frame.get("type") != "frame":
+                            continue
+                        arrived = time.monotonic()
+                        due_to_client.append(arrived - (runner.t0 + frame["seq"] / fps))
+                        if got_first is None and frame["weights"]["JawOpen"] > rest_jaw + 1e-4:
+                            got_first = arrived
+                        if frame["t"] >= onset - 1e-6:
+                            got_onset = arrived
+                    return (got_first or got_onset) - sent, got_onset - sent
+
+                if progress:
+                    progress(f"latency: {2 * samples} phoneme messages")
+                # (a) An event that starts at the time the mouth shows now: the
+                # next frame must reflect it. This is the pipeline latency.
+                pipeline = [(await sample(-lookahead))[0] for _ in range(samples)]
+                # (b) An event that starts now on the stream clock: its onset
+                # frame leaves lookahead later, plus what the server adds.
+                onset_frame = [(await sample(0.0))[1] for _ in range(samples)]
+                results["latency_ms"] = {
+                    "lookahead_ms": lookahead * 1e3,
+                    "message_to_first_reflecting_frame": _percentiles(pipeline),
+                    "message_to_onset_frame": _percentiles(onset_frame),
+                    "added_beyond_lookahead": _percentiles(np.array(onset_frame) - lookahead),
+                    # Without the wait for the next tick (half a period on average):
+                    "tick_due_to_client": _percentiles(due_to_client),
+                }
+                # Jitter: arrival intervals while speaking continuously.
+                if progress:
+                    progress(f"jitter: {jitter_s:g} s at {fps:g} fps")
+                lateness.clear()
+                vmc.arrivals.clear()
+                skipped_before = runner.clock.skipped
+                arrivals: list[float] = []
+                start = time.monotonic() - runner.t0 + 0.2
+                span = events[-1].end
+                pushed_until = -1.0
+                end = time.perf_counter() + jitter_s
+                await ws.send(json.dumps({"type": "utterance", "start": round(start, 6)}))
+                loop_index = 0
+                while time.perf_counter() < end:
+                    now_rel = time.monotonic() - runner.t0 - start
+                    if now_rel + 1.0 > pushed_until:  # keep ~1 s of speech queued
+                        offset = loop_index * (span + 0.1)
+                        batch = [{"phoneme": e.phoneme, "start": round(e.start + offset, 5), "end": round(e.end + offset, 5)}
+                                 for e in events]
+                        await ws.send(json.dumps({"type": "phonemes", "phonemes": batch}))
+                        pushed_until = offset + span
+                        loop_index += 1
+                    text = await ws.recv()
+                    if text.startswith('{"type":"frame"'):
+                        arrivals.append(time.perf_counter())
+                period = 1.0 / fps
+                ws_intervals = np.diff(arrivals)
+                vmc_intervals = np.diff(vmc.arrivals) if len(vmc.arrivals) > 1 else np.zeros(0)
+                results["jitter"] = {
+                    "duration_s": jitter_s,
+                    "fps": fps,
+                    "server_tick_lateness_ms": _percentiles(lateness),
+                    "ws_interval_error_ms": _interval_stats(ws_intervals, period),
+                    "vmc_interval_error_ms": _interval_stats(vmc_intervals, period),
+                    "skipped_ticks": runner.clock.skipped - skipped_before,
+                }
+
+        asyncio.run(client())
+    vmc.close()
+    return results
+
+
+def _interval_stats(intervals: np.ndarray, period: float) -> dict[str, float]:
+    if intervals.size == 0:
+        return {"n": 0}
+    error = (intervals - period) * 1e3
+    return {
+        "n": int(intervals.size),
+        "mean_interval_ms": float(intervals.mean() * 1e3),
+        "std_ms": float(error.std()),
+        "p1": float(np.percentile(error, 1)),
+        "p99": float(np.percentile(error, 99)),
+        "max_abs": float(np.abs(error).max()),
+    }
+
+
+def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: float) -> dict:
+    from websockets.asyncio.client import connect
+
+    from ..model import load_default_model
+    from ..synth import text_to_events
+    from ..wire.messages import PhonemesMessage, UtteranceMessage
+    from .runner import LiveRunner, StreamSpec, VmcOutput, WebSocketOutput
+
+    model = load_default_model()
+    sink = _UdpCounter()
+    events = text_to_events(_TEXT, model, start=0.0)
+    span = events[-1].end + 0.1
+    state: dict[str, Any] = {"loops": [0] * n_streams}
+    tick_times: list[float] = []
+
+    def make_runner(t0: float):
+        ws_out = WebSocketOutput()
+        specs = [
+            StreamSpec(f"s{i}", model, outputs=[VmcOutput(port=sink.port), ws_out]) for i in range(n_streams)
+        ]
+        return LiveRunner(specs, t0=t0, fps=fps, lookahead=lookahead, event_burst=1e6, events_per_second=1e6)
+
+    def on_tick(result) -> None:
+        runner = server.runner
+        t = result.stream_time
+        if "start" not in state:
+            state["start"] = t + 0.05
+            for i in range(n_streams):
+                runner.handle_message(UtteranceMessage(f"s{i}", state["start"] + 0.01 * i), now=runner.t0 + t)
+        for i in range(n_streams):
+            queued_until = state["loops"][i] * span
+            if t - state["start"] + 1.0 > queued_until:
+                offset = queued_until
+                batch = tuple(type(e)(e.phoneme, e.start + offset, e.end + offset) for e in events)
+                runner.handle_message(PhonemesMessage(f"s{i}", batch), now=runner.t0 + t)
+                state["loops"][i] += 1
+
+    server = _ServerThread(make_runner, on_tick=on_tick)
+    with server:
+        async def client() -> int:
+            received = 0
+            async with connect(f"ws://127.0.0.1:{server.port}/", max_size=None) as ws:
+                end = time.perf_counter() + seconds
+                await ws.recv()  # welcome
+                settle = time.perf_counter() + 0.3
+                while time.perf_counter() < settle:
+                    await ws.recv()
+                before = server.runner.clock.stats()
+                server.server.tick_seconds.clear()
+                while time.perf_counter() < end:
+                    await ws.recv(decode=False)  # bytes: no UTF-8 decoding cost in the client
+                    received += 1
+                after = server.runner.clock.stats()
+                tick_times.extend(list(server.server.tick_seconds))
+                state["clock"] = {k: after[k] - before[k] for k in ("ticks", "skipped", "late")}
+            return received
+
+        received = asyncio.run(client())
+        runner = server.runner
+    sink.close()
+    clock = state["clock"]
+    total = max(clock["ticks"] + clock["skipped"], 1)
+    late_fraction = (clock["late"] + clock["skipped"]) / total
+    work = _percentiles(tick_times)
+    period_ms = 1e3 / fps
+    return {
+        "streams": n_streams,
+        "ticks": clock["ticks"],
+        "skipped": clock["skipped"],
+        "late": clock["late"],
+        "late_fraction": late_fraction,
+        "ws_messages_received": received,
+        "vmc_datagrams_received": sink.datagrams,
+        "work_ms": work,
+        "work_p95_ms": float(np.percentile(np.asarray(tick_times) * 1e3, 95)) if tick_times else math.nan,
+        "events": runner.counters.get("events", 0),
+        # The tick's work fits in its frame, and the schedule held.
+        "sustained": bool(tick_times)
+        and float(np.percentile(np.asarray(tick_times) * 1e3, 95)) < period_ms
+        and late_fraction <= _LATE_FRACTION,
+    }
+
+
+def _trial(n: int, trials: list, **kwargs) -> bool:
+    # A shared machine can stall any process for a frame or two: a failed
+    # trial is run once more and the better result counts.
+    trial = _streams_trial(n, **kwargs)
+    trials.append(trial)
+    if not trial["sustained"]:
+        trial = _streams_trial(n, **kwargs)
+        trial["retry"] = True
+        trials.append(trial)
+    return trial["sustained"]
+
+
+def _capacity(*, seconds: float, fps: float, lookahead: float, max_streams: int, progress) -> dict:
+    trials: list = []
+    good, bad = 0, None
+    n = 1
+    while n <= max_streams:
+        if progress:
+            progress(f"streams: {n} x {fps:g} fps for {seconds:g} s")
+        if not _trial(n, trials, seconds=seconds, fps=fps, lookahead=lookahead):
+            bad = n
+            break
+        good = n
+        n *= 2
+    # Bisect between the last sustained and the first late count (3 steps at most).
+    steps = 0
+    while bad is not None and bad - good > max(1, good // 8) and steps < 3:
+        mid = (good + bad) // 2
+        if progress:
+            progress(f"streams: {mid} x {fps:g} fps for {seconds:g} s")
+        if _trial(mid, trials, seconds=seconds, fps=fps, lookahead=lookahead):
+            good = mid
+        else:
+            bad = mid
+        steps += 1
+    counts = np.array([t["streams"] for t in trials], dtype=np.float64)
+    medians = np.array([t["work_ms"].get("p50", math.nan) for t in trials])
+    fit: dict[str, float] = {}
+    if len(set(counts.tolist())) >= 2 and np.all(np.isfinite(medians)):
+        slope, intercept = np.polyfit(counts, medians, 1)
+        fit = {"per_stream_ms": float(slope), "fixed_ms": float(intercept)}
+        if slope > 0:
+            fit["estimated_streams_at_half_cpu"] = float((0.5e3 / fps - intercept) / slope)
+    return {
+        **fit,
+        "max_sustained_streams": good,
+        "first_late_streams": bad,
+        "limit_reached": bad is None,
+        "trial_seconds": seconds,
+        "trials": trials,
+    }
+
+
+def run_live_benchmarks(
+    *,
+    quick: bool = False,
+    duration_s: float | None = None,
+    latency_samples: int | None = None,
+    stream_trial_s: float | None = None,
+    max_streams: int = 1024,
+    fps: float = 60.0,
+    lookahead: float = 0.1,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Run the loopback benchmarks and return the figures.
+
+    Parameters
+    ----------
+    quick : bool, default False
+        Short runs: 3 s of jitter, 10 latency samples, 1.5 s stream trials.
+    duration_s : float, optional
+        Seconds of the jitter measurement (default 60, quick 3).
+    latency_samples : int, optional
+        Phoneme messages timed (default 40, quick 10).
+    stream_trial_s : float, optional
+        Seconds per stream-count trial (default 5, quick 1.5).
+    max_streams : int, default 1024
+    fps : float, default 60
+    lookahead : float, default 0.1
+        Seconds.
+    progress : callable, optional
+        Called with a short text before each part.
+
+    Returns
+    -------
+    dict
+        ``latency_ms`` (p50/p99/max/mean, milliseconds), ``jitter``
+        (interval errors in ms), ``streams`` (``max_sustained_streams`` and
+        each trial), ``machine`` (CPU count).
+    """
+    from .. import kernels
+
+    kernels.warm_up()
+    jitter_s = duration_s if duration_s is not None else (3.0 if quick else 60.0)
+    samples = latency_samples if latency_samples is not None else (10 if quick else 40)
+    trial_s = stream_trial_s if stream_trial_s is not None else (1.5 if quick else 5.0)
+    import os
+
+    results: dict[str, Any] = {"machine": {"cpus": os.cpu_count()}, "fps": fps, "lookahead_s": lookahead}
+    results.update(_latency_and_jitter(samples=samples, jitter_s=jitter_s, fps=fps, lookahead=lookahead, progress=progress))
+    results["streams"] = _capacity(seconds=trial_s, fps=fps, lookahead=lookahead, max_streams=max_streams, progress=progress)
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m dam_live.live.bench [--quick] [--duration S] [--json]``."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(prog="python -m dam_live.live.bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--duration", type=float, help="jitter seconds (default 60, quick 3)")
+    parser.add_argument("--samples", type=int, help="latency samples")
+    parser.add_argument("--trial", type=float, help="seconds per stream-count trial")
+    parser.add_argument("--max-streams", type=int, default=1024)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    results = run_live_benchmarks(
+        quick=args.quick, duration_s=args.duration, latency_samples=args.samples, stream_trial_s=args.trial,
+        max_streams=args.max_streams, progress=lambda m: print(f"bench: {m} ...", file=sys.stderr, flush=True),
+    )
+    if args.json:
+        print(json.dumps(results, indent=1))
+    else:
+        trials = results["streams"].pop("trials")
+        print(json.dumps(results, indent=1))
+        print("stream trials:")
+        for t in trials:
+            print(f"  {t['streams']:5d} streams: ticks {t['ticks']:5d}, skipped {t['skipped']:4d}, late {t['late']:4d}, "
+                  f"work p50 {t['work_ms'].get('p50', math.nan):.2f} ms p95 {t['work_p95_ms']:.2f} ms, "
+                  f"{'ok' if t['sustained'] else 'LATE'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

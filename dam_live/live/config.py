@@ -1,0 +1,420 @@
+"""The ``dam-live serve --config FILE`` format, and HOST:PORT parsing.
+
+A config file is JSON::
+
+    {
+      "fps": 60,
+      "lookahead": 0.1,
+      "ws": "127.0.0.1:8765",
+      "token": null,
+      "osc_in": "127.0.0.1:9100",
+      "limits": {"max_message_bytes": 65536, "max_events": 512,
+                 "events_per_second": 200, "messages_per_second": 100,
+                 "max_clients": 8},
+      "streams": [
+        {"name": "alice", "model": "default", "retarget": "arkit", "offset": 0.0,
+         "outputs": [{"type": "vmc", "address": "127.0.0.1:39539", "bundled": true},
+                     {"type": "ws"}]},
+        {"name": "bob", "model": "models/bob.json", "retarget": "rig/bob-mapping.json",
+         "outputs": [{"type": "vrchat", "address": "127.0.0.1:9000"},
+                     {"type": "livelink", "address": "127.0.0.1:11111", "subject": "bob"}]}
+      ]
+    }
+
+Every key but ``streams`` is optional (the command line overrides them).
+``model`` is ``"default"`` (the embedded model) or a model file;
+``retarget`` a preset (``arkit``, ``arkit_camel``, ``vrm0``, ``vrm1``,
+``oculus``, ``vrchat``) or a mapping file; relative paths are relative to
+the config file. Streams naming the same model file share one evaluation
+bank. Output types and their keys:
+
+- ``vmc``: ``address`` (default 127.0.0.1:39539), ``bundled`` (true),
+  ``retarget`` (default: the stream's).
+- ``vrchat``: ``address`` (127.0.0.1:9000), ``prefix`` ("FT/v2/"),
+  ``retarget`` ("vrchat").
+- ``livelink``: ``address`` (127.0.0.1:11111), ``subject`` (the stream
+  name); always the 52 ARKit shapes.
+- ``ws``: the server's WebSocket (``"ws"`` at the top level), with the
+  stream's retarget.
+
+Errors raise :class:`~dam_live.errors.ConfigError` naming the file and field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import ConfigError
+
+__all__ = [
+    "OUTPUT_TYPES",
+    "DEFAULT_PORTS",
+    "OutputConfig",
+    "StreamConfig",
+    "ServeConfig",
+    "parse_host_port",
+    "is_loopback",
+    "load_config",
+    "config_from_dict",
+    "build_output",
+    "build_stream_specs",
+    "outputs_from_flags",
+    "make_frame_server",
+]
+
+OUTPUT_TYPES = ("vmc", "vrchat", "livelink", "ws")
+DEFAULT_PORTS = {"vmc": 39539, "vrchat": 9000, "livelink": 11111, "ws": 8765, "osc_in": 9100}
+_TOP_KEYS = {"fps", "lookahead", "ws", "token", "osc_in", "limits", "streams"}
+_LIMIT_KEYS = {"max_message_bytes", "max_events", "events_per_second", "messages_per_second", "max_clients"}
+_STREAM_KEYS = {"name", "model", "retarget", "target_prefix", "offset", "outputs"}
+_OUTPUT_KEYS = {
+    "vmc": {"type", "address", "host", "port", "bundled", "retarget"},
+    "vrchat": {"type", "address", "host", "port", "prefix", "retarget"},
+    "livelink": {"type", "address", "host", "port", "subject"},
+    "ws": {"type"},
+}
+
+
+def parse_host_port(text: str, *, default_port: int | None = None, what: str = "address") -> tuple[str, int]:
+    """``"HOST:PORT"`` (also ``":PORT"``, ``"PORT"``, ``"[::1]:PORT"``, or
+    ``"HOST"`` with *default_port*) as ``(host, port)``; host defaults to
+    127.0.0.1. Port 0 means "any free port".
+
+    Raises
+    ------
+    ConfigError
+        Naming *what* and the bad value.
+    """
+    if not isinstance(text, str) or not text.strip():
+        raise ConfigError(f"{what}: expected HOST:PORT, got {text!r}")
+    text = text.strip()
+    host, port_text = "127.0.0.1", None
+    if text.startswith("["):
+        close = text.find("]")
+        if close < 0:
+            raise ConfigError(f"{what}: unclosed '[' in {text!r}")
+        host = text[1:close]
+        rest = text[close + 1 :]
+        if rest:
+            if not rest.startswith(":"):
+                raise ConfigError(f"{what}: expected [HOST]:PORT, got {text!r}")
+            port_text = rest[1:]
+    elif text.isdigit():
+        port_text = text
+    elif text.count(":") == 1:
+        head, port_text = text.split(":")
+        host = head or host
+    elif ":" in text:
+        raise ConfigError(f"{what}: write IPv6 addresses as [HOST]:PORT, got {text!r}")
+    else:
+        host = text
+    if port_text is None:
+        if default_port is None:
+            raise ConfigError(f"{what}: missing port in {text!r} (expected HOST:PORT)")
+        return host, default_port
+    if not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
+        raise ConfigError(f"{what}: port must be 0-65535, got {port_text!r}")
+    return host, int(port_text)
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.x.x.x, ::1 and localhost."""
+    return host in ("localhost", "::1") or host.startswith("127.")
+
+
+@dataclass
+class OutputConfig:
+    """One output of a stream (see the module docstring for the keys)."""
+
+    type: str
+    host: str = "127.0.0.1"
+    port: int = 0
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class StreamConfig:
+    name: str
+    model: str = "default"
+    retarget: str = "arkit"
+    target_prefix: str = ""
+    offset: float = 0.0
+    outputs: list[OutputConfig] = field(default_factory=list)
+
+
+@dataclass
+class ServeConfig:
+    """A parsed config file (or the command line's equivalent)."""
+
+    streams: list[StreamConfig] = field(default_factory=list)
+    fps: float | None = None
+    lookahead: float | None = None
+    ws: tuple[str, int] | None = None
+    token: str | None = None
+    osc_in: tuple[str, int] | None = None
+    limits: dict[str, float] = field(default_factory=dict)
+
+
+def _number(value: Any, where: str, *, minimum: float | None = None, integer: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{where}: expected a number, got {value!r}")
+    if integer and not float(value).is_integer():
+        raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise ConfigError(f"{where}: must be >= {minimum:g}, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def _string(value: Any, where: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise ConfigError(f"{where}: expected a non-empty string, got {value!r}")
+    return value
+
+
+def _address(value: Any, where: str, default_port: int) -> tuple[str, int]:
+    if isinstance(value, dict):
+        unknown = set(value) - {"host", "port"}
+        if unknown:
+            raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+        host = _string(value.get("host", "127.0.0.1"), f"{where}.host")
+        port = _number(value.get("port", default_port), f"{where}.port", minimum=0, integer=True)
+        if port > 65535:
+            raise ConfigError(f"{where}.port: must be 0-65535")
+        return host, port
+    return parse_host_port(_string(value, where), default_port=default_port, what=where)
+
+
+def _resolve(path: str, base: Path | None) -> str:
+    if base is None or os.path.isabs(path):
+        return path
+    return str((base / path).resolve())
+
+
+def _looks_like_file(text: str) -> bool:
+    return text.lower().endswith(".json") or "/" in text or os.sep in text
+
+
+def config_from_dict(data: Any, *, where: str = "config", base: Path | None = None) -> ServeConfig:
+    """Validate a decoded config (relative paths resolved against *base*)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: top level must be a JSON object")
+    unknown = set(data) - _TOP_KEYS
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}; allowed: {', '.join(sorted(_TOP_KEYS))}")
+    config = ServeConfig()
+    if "fps" in data:
+        config.fps = _number(data["fps"], f"{where}: fps", minimum=1)
+    if "lookahead" in data:
+        config.lookahead = _number(data["lookahead"], f"{where}: lookahead", minimum=0)
+    if data.get("ws") is not None:
+        config.ws = _address(data["ws"], f"{where}: ws", DEFAULT_PORTS["ws"])
+    if data.get("token") is not None:
+        config.token = _string(data["token"], f"{where}: token")
+    if data.get("osc_in") is not None:
+        config.osc_in = _address(data["osc_in"], f"{where}: osc_in", DEFAULT_PORTS["osc_in"])
+    limits = data.get("limits", {})
+    if not isinstance(limits, dict):
+        raise ConfigError(f"{where}: limits must be an object")
+    unknown = set(limits) - _LIMIT_KEYS
+    if unknown:
+        raise ConfigError(f"{where}: limits: unknown key(s) {', '.join(sorted(unknown))}; allowed: {', '.join(sorted(_LIMIT_KEYS))}")
+    for key, value in limits.items():
+        integer = key in ("max_message_bytes", "max_events", "max_clients")
+        config.limits[key] = _number(value, f"{where}: limits.{key}", minimum=1, integer=integer)
+    streams = data.get("streams")
+    if not isinstance(streams, list) or not streams:
+        raise ConfigError(f"{where}: streams must be a non-empty list")
+    names: set[str] = set()
+    for i, item in enumerate(streams):
+        at = f"{where}: streams[{i}]"
+        if not isinstance(item, dict):
+            raise ConfigError(f"{at}: expected an object")
+        unknown = set(item) - _STREAM_KEYS
+        if unknown:
+            raise ConfigError(f"{at}: unknown key(s) {', '.join(sorted(unknown))}; allowed: {', '.join(sorted(_STREAM_KEYS))}")
+        name = _string(item.get("name", f"stream{i}" if i else "main"), f"{at}.name")
+        if name in names:
+            raise ConfigError(f"{at}.name: {name!r} is used twice")
+        names.add(name)
+        model = _string(item.get("model", "default"), f"{at}.model")
+        retarget = _string(item.get("retarget", "arkit"), f"{at}.retarget")
+        stream = StreamConfig(
+            name=name,
+            model=model if model == "default" else _resolve(model, base),
+            retarget=_resolve(retarget, base) if _looks_like_file(retarget) else retarget,
+            target_prefix=str(item.get("target_prefix", "")),
+            offset=_number(item.get("offset", 0.0), f"{at}.offset"),
+        )
+        outputs = item.get("outputs", [])
+        if not isinstance(outputs, list):
+            raise ConfigError(f"{at}.outputs: expected a list")
+        for j, out in enumerate(outputs):
+            stream.outputs.append(_output(out, f"{at}.outputs[{j}]", base))
+        config.streams.append(stream)
+    return config
+
+
+def _output(item: Any, at: str, base: Path | None) -> OutputConfig:
+    if isinstance(item, str):
+        item = {"type": item}
+    if not isinstance(item, dict):
+        raise ConfigError(f"{at}: expected an object with a type")
+    kind = item.get("type")
+    if kind not in OUTPUT_TYPES:
+        raise ConfigError(f"{at}.type: must be one of {', '.join(OUTPUT_TYPES)}, got {kind!r}")
+    unknown = set(item) - _OUTPUT_KEYS[kind]
+    if unknown:
+        raise ConfigError(f"{at}: unknown key(s) {', '.join(sorted(unknown))} for a {kind} output")
+    out = OutputConfig(kind)
+    if kind != "ws":
+        if "address" in item:
+            out.host, out.port = _address(item["address"], f"{at}.address", DEFAULT_PORTS[kind])
+        else:
+            out.host, out.port = _address(
+                {"host": item.get("host", "127.0.0.1"), "port": item.get("port", DEFAULT_PORTS[kind])},
+                at,
+                DEFAULT_PORTS[kind],
+            )
+        if out.port == 0:
+            raise ConfigError(f"{at}: an output needs a destination port (not 0)")
+    for key in ("bundled",):
+        if key in item:
+            if not isinstance(item[key], bool):
+                raise ConfigError(f"{at}.{key}: expected true or false")
+            out.options[key] = item[key]
+    for key in ("prefix", "subject"):
+        if key in item:
+            if not isinstance(item[key], str):
+                raise ConfigError(f"{at}.{key}: expected a string")
+            out.options[key] = item[key]
+    if "retarget" in item:
+        retarget = _string(item["retarget"], f"{at}.retarget")
+        out.options["retarget"] = _resolve(retarget, base) if _looks_like_file(retarget) else retarget
+    return out
+
+
+def load_config(path: str | os.PathLike) -> ServeConfig:
+    """Read and validate a config file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"{path}: cannot read config file: {error}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ConfigError(f"{path}: bad JSON at line {error.lineno} column {error.colno}: {error.msg}") from None
+    return config_from_dict(data, where=str(path), base=path.resolve().parent)
+
+
+def build_output(config: OutputConfig, *, fps: float = 60.0) -> Any:
+    """The runner output object for one output config."""
+    from .runner import LiveLinkOutput, VmcOutput, VRChatOutput, WebSocketOutput
+
+    options = config.options
+    if config.type == "vmc":
+        return VmcOutput(host=config.host, port=config.port, bundled=options.get("bundled", True),
+                         target=options.get("retarget"))
+    if config.type == "vrchat":
+        return VRChatOutput(host=config.host, port=config.port, prefix=options.get("prefix", "FT/v2/"),
+                            target=options.get("retarget", "vrchat"))
+    if config.type == "livelink":
+        return LiveLinkOutput(host=config.host, port=config.port, subject=options.get("subject"), fps=int(round(fps)))
+    return WebSocketOutput()
+
+
+def build_stream_specs(config: ServeConfig, *, fps: float = 60.0, ws_output: Any = None) -> list:
+    """StreamSpecs with loaded models and built outputs.
+
+    Streams naming the same model file get the same model object (one
+    bank). Every ``ws`` output of every stream is the single *ws_output*
+    object when given (one WebSocket server per process).
+    """
+    from ..model import load_default_model, load_model
+    from .runner import StreamSpec
+
+    models: dict[str, Any] = {}
+    specs = []
+    for stream in config.streams:
+        key = stream.model if stream.model == "default" else os.path.realpath(stream.model)
+        if key not in models:
+            models[key] = load_default_model() if key == "default" else load_model(stream.model)
+        outputs = []
+        for out in stream.outputs:
+            if out.type == "ws" and ws_output is not None:
+                outputs.append(ws_output)
+            else:
+                outputs.append(build_output(out, fps=fps))
+        specs.append(
+            StreamSpec(stream.name, models[key], retarget=stream.retarget, target_prefix=stream.target_prefix,
+                       outputs=outputs, offset=stream.offset)
+        )
+    return specs
+
+
+def outputs_from_flags(
+    *,
+    vmc: str | None = None,
+    vrchat: str | None = None,
+    livelink: str | None = None,
+    vmc_bundled: bool = True,
+    vrchat_prefix: str = "FT/v2/",
+) -> list[OutputConfig]:
+    """Output configs for the ``--vmc/--vrchat/--livelink HOST:PORT`` flags."""
+    outputs = []
+    for kind, text in (("vmc", vmc), ("vrchat", vrchat), ("livelink", livelink)):
+        if text is None:
+            continue
+        host, port = parse_host_port(text, default_port=DEFAULT_PORTS[kind], what=f"--{kind}")
+        if port == 0:
+            raise ConfigError(f"--{kind}: a destination port is needed (not 0)")
+        out = OutputConfig(kind, host, port)
+        if kind == "vmc":
+            out.options["bundled"] = vmc_bundled
+        if kind == "vrchat":
+            out.options["prefix"] = vrchat_prefix
+        outputs.append(out)
+    return outputs
+
+
+def make_frame_server(
+    host: str,
+    port: int,
+    *,
+    token: str | None = None,
+    limits: dict | None = None,
+    clock: Any = None,
+) -> Any:
+    """The WebSocket :class:`~dam_live.live.websocket.FrameServer` for the CLI.
+
+    *limits* keys: ``max_message_bytes`` (65536), ``max_clients`` (8),
+    ``messages_per_second`` (100). Warns when binding beyond loopback
+    without a token.
+    """
+    import logging
+
+    from .websocket import FrameServer
+
+    limits = limits or {}
+    if not is_loopback(host) and token is None:
+        logging.getLogger(__name__).warning(
+            "WebSocket server on %s without a token: anyone who can reach it can drive the avatar "
+            "(use --token or bind 127.0.0.1)", host,
+        )
+    rate = float(limits.get("messages_per_second", 100.0))
+    kwargs = {} if clock is None else {"clock": clock.now}
+    return FrameServer(
+        host=host,
+        port=port,
+        token=token,
+        max_message_size=int(limits.get("max_message_bytes", 65536)),
+        max_clients=int(limits.get("max_clients", 8)),
+        inbound_rate=rate,
+        inbound_burst=max(rate, 1.0),
+        **kwargs,
+    )

@@ -1,0 +1,205 @@
+"""``dam-live serve`` as a real subprocess, driven by real clients, stopped by signals."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import re
+import selectors
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from dam_live.cli import build_parser
+from dam_live.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.network
+
+
+def start(*args: str, stdin=subprocess.DEVNULL) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.Popen(
+        [sys.executable, "-m", "dam_live", *args],
+        cwd=ROOT, env=env, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )
+
+
+def read_stderr_until(proc: subprocess.Popen, pattern: str, timeout: float = 30.0) -> tuple[re.Match, str]:
+    """Read the child's stderr line by line until *pattern* matches."""
+    selector = selectors.DefaultSelector()
+    selector.register(proc.stderr, selectors.EVENT_READ)
+    seen = ""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if not selector.select(timeout=0.2):
+            if proc.poll() is not None:
+                break
+            continue
+        line = proc.stderr.readline().decode("utf-8", "replace")
+        if not line:
+            break
+        seen += line
+        match = re.search(pattern, line)
+        if match:
+            return match, seen
+    proc.kill()
+    raise AssertionError(f"no line matching {pattern!r}; stderr so far:\n{seen}")
+
+
+def stop(proc: subprocess.Popen, sig: int) -> tuple[int, str]:
+    proc.send_signal(sig)
+    try:
+        _, err = proc.communicate(timeout=15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise AssertionError("the server did not exit after the signal")
+    return proc.returncode, err.decode("utf-8", "replace")
+
+
+class VmcReceiver:
+    def __init__(self) -> None:
+        from pythonosc.dispatcher import Dispatcher
+        from pythonosc.osc_server import ThreadingOSCUDPServer
+
+        self.jaw: list[float] = []
+        dispatcher = Dispatcher()
+        dispatcher.map("/VMC/Ext/Blend/Val", lambda address, name, value: self.jaw.append(value) if name == "JawOpen" else None)
+        self.server = ThreadingOSCUDPServer(("127.0.0.1", 0), dispatcher)
+        self.port = self.server.server_address[1]
+        threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True).start()
+
+    def close(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+
+WORD = {"type": "phonemes", "id": 1, "phonemes": [
+    {"phoneme": "M", "start": 0.1, "end": 0.18}, {"phoneme": "AA", "start": 0.18, "end": 0.4},
+    {"phoneme": "P", "start": 0.4, "end": 0.48}]}
+
+
+async def speak_and_collect(url: str, *, stream: str | None = None, seconds: float = 1.2) -> tuple[list[dict], list[dict]]:
+    from websockets.asyncio.client import connect
+
+    frames, replies = [], []
+    async with connect(url) as client:
+        utterance = {"type": "utterance", "start": "now"}
+        word = dict(WORD)
+        if stream:
+            utterance["stream"] = word["stream"] = stream
+        await client.send(json.dumps(utterance))
+        await client.send(json.dumps(word))
+        await client.send("{garbage")  # the server answers and carries on
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            message = json.loads(await asyncio.wait_for(client.recv(), 5))
+            (frames if message["type"] in ("frame", "frames") else replies).append(message)
+    return frames, replies
+
+
+def test_serve_on_an_ephemeral_port_then_sigint():
+    vmc = VmcReceiver()
+    proc = start("serve", "--ws", "127.0.0.1:0", "--vmc", f"127.0.0.1:{vmc.port}", "--lookahead", "0.05")
+    try:
+        match, _ = read_stderr_until(proc, r"ws ws://127\.0\.0\.1:(\d+)/")
+        url = f"ws://127.0.0.1:{match.group(1)}/"
+        frames, replies = asyncio.run(speak_and_collect(url))
+        code, err = stop(proc, signal.SIGINT)
+    finally:
+        vmc.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 0, err
+    assert "stopped" in err
+    kinds = [(r["type"], r.get("of") or r.get("code")) for r in replies]
+    assert ("ack", "utterance") in kinds and ("ack", "phonemes") in kinds and ("error", "bad_json") in kinds
+    jaws = [f["weights"]["JawOpen"] for f in frames]
+    assert len(frames) > 10 and max(jaws) > 0.3 and jaws[-1] < 1e-3  # spoke, then back at rest
+    assert max(vmc.jaw) > 0.3
+
+
+def test_serve_with_a_config_of_two_streams_then_sigterm(tmp_path):
+    config = {
+        "fps": 30,
+        "ws": "127.0.0.1:0",
+        "streams": [
+            {"name": "alice", "outputs": ["ws"]},
+            {"name": "bob", "retarget": "vrm1", "offset": 0.02, "outputs": [{"type": "ws"}]},
+        ],
+    }
+    path = tmp_path / "avatars.json"
+    path.write_text(json.dumps(config))
+    proc = start("serve", "--config", str(path))
+    try:
+        match, _ = read_stderr_until(proc, r"ws ws://127\.0\.0\.1:(\d+)/.*streams: alice, bob.*30 fps")
+        frames, _ = asyncio.run(speak_and_collect(f"ws://127.0.0.1:{match.group(1)}/", stream="bob"))
+        code, err = stop(proc, signal.SIGTERM)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 0, err
+    assert frames and all(f["type"] == "frames" for f in frames)
+    by_stream = {name: [next(x for x in f["frames"] if x["stream"] == name)["weights"] for f in frames] for name in ("alice", "bob")}
+    assert set(by_stream["bob"][0]) == {"aa", "ih", "ou", "ee", "oh"}
+    assert max(w["aa"] for w in by_stream["bob"]) > 0.2
+    assert max(w["JawOpen"] for w in by_stream["alice"]) == 0.0  # alice said nothing
+
+
+def test_serve_stdin_replies_on_stdout():
+    lines = "\n".join([
+        '{"type":"ping","id":"hello"}',
+        '{"phoneme":"AA","start":0.2,"end":0.4,"id":2}',
+        "not json at all",
+        '{"phoneme":"AA","start":0.1,"end":0.3}',
+        '{"type":"stats","id":"s"}',
+    ]) + "\n"
+    proc = start("serve", "--stdin", "--duration", "1.5", stdin=subprocess.PIPE)
+    out, err = proc.communicate(lines.encode(), timeout=60)
+    assert proc.returncode == 0, err.decode()
+    replies = [json.loads(line) for line in out.decode().splitlines()]
+    assert [(r["type"], r.get("of") or r.get("code")) for r in replies] == [
+        ("ack", "ping"), ("ack", "phonemes"), ("error", "bad_json"), ("error", "time_backwards"), ("ack", "stats"),
+    ]
+    assert replies[0]["id"] == "hello" and replies[0]["streams"] == ["main"]
+    assert replies[-1]["stats"]["counters"]["events"] == 1
+    assert b"ws://" not in err  # stdin given: no WebSocket server by default
+
+
+def test_serve_bad_config_is_a_clean_error(tmp_path):
+    path = tmp_path / "bad.json"
+    path.write_text('{"streams": [{"name": "a", "outputs": [{"type": "smoke-signals"}]}]}')
+    proc = start("serve", "--config", str(path))
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1
+    assert "dam-live serve: error:" in err.decode() and "smoke-signals" in err.decode()
+
+
+def test_flags_build_streams_and_outputs():
+    from dam_live.cli.serve import build
+    from dam_live.live.runner import VmcOutput, VRChatOutput, WebSocketOutput
+
+    args = build_parser().parse_args([
+        "serve", "--ws", ":9999", "--vmc", "127.0.0.1:39540", "--vmc-unbundled", "--vrchat", "localhost",
+        "--retarget", "vrm0", "--stream", "avatar", "--events-per-second", "50",
+    ])
+    config, specs, ws_output = build(args)
+    assert config.ws == ("127.0.0.1", 9999) and config.limits["events_per_second"] == 50
+    (spec,) = specs
+    assert spec.name == "avatar" and spec.retarget == "vrm0"
+    kinds = [type(o) for o in spec.outputs]
+    assert kinds == [VmcOutput, VRChatOutput, WebSocketOutput]
+    assert spec.outputs[0].bundled is False and spec.outputs[1].port == 9000 and spec.outputs[2] is ws_output
+    # No input named: a WebSocket server on the default port.
+    config, _, _ = build(build_parser().parse_args(["serve"]))
+    assert config.ws == ("127.0.0.1", 8765)
+    with pytest.raises(ConfigError):
+        build(build_parser().parse_args(["serve", "--vmc", "127.0.0.1:0"]))
+    with pytest.raises(ConfigError):
+        build(build_parser().parse_args(["serve", "--events-per-second", "-1"]))
