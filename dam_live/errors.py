@@ -9,6 +9,7 @@ so a caller (a server loop, say) can catch them all in one place::
     ├── EventError        a phoneme event or a frame request breaks the stream rules
     ├── DataError         a capture, alignment or phoneme file is malformed
     ├── AlignError        forced alignment could not run or failed
+    ├── TrackError        face tracking of a video could not run
     ├── TrainingError     a model could not be fitted from the given data
     ├── ProtocolError     a wire message is malformed or too large
     ├── ConfigError       a configuration file or command-line value is invalid
@@ -27,6 +28,7 @@ __all__ = [
     "EventError",
     "DataError",
     "AlignError",
+    "TrackError",
     "TrainingError",
     "ProtocolError",
     "ConfigError",
@@ -66,12 +68,29 @@ class AlignError(DamLiveError):
     """Forced alignment could not run or produced no alignment."""
 
 
+class TrackError(DamLiveError):
+    """Face tracking of a video could not run (no tracker installed, ffmpeg
+    missing or failing, a video without frames)."""
+
+
 class TrainingError(DamLiveError):
     """A model could not be fitted from the given data."""
 
 
 class ProtocolError(DamLiveError):
-    """A wire message is malformed, of an unknown type, or too large."""
+    """A wire message is malformed, of an unknown type, or too large.
+
+    ``ProtocolError(message, code="bad_json")``: *code* (attribute ``.code``,
+    default None) is the machine-readable reason sent to clients, one of
+    :data:`dam_live.wire.messages.ERROR_CODES`.
+    """
+
+    def __init__(self, *args: object, code: str | None = None) -> None:
+        super().__init__(*args)
+        self.code = code
+
+    def __reduce__(self):  # keep the code through pickling (multiprocessing)
+        return (type(self), self.args, {"code": self.code})
 
 
 class ConfigError(DamLiveError):

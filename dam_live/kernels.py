@@ -171,41 +171,76 @@ def warm_up() -> None:
 
 # ---------------------------------------------------------------------------
 # Training kernels (dam_live.train): design matrices, losses and gradients of
-# DAM and of the two baselines of the paper (Cohen-Massaro, MMM). Checked
-# against NumPy references in tests/test_kernels_train.py.
+# DAM and of the two baselines of the paper (Cohen-Massaro, MMM), plus a
+# small dense Cholesky solver. Checked against NumPy references in
+# tests/test_kernels_train.py.
 #
-# Many utterances are packed one after another: the frames of utterance q are
-# rows frame_offsets[q]:frame_offsets[q + 1] of times/targets, its instances
-# (sorted by centre) instance_offsets[q]:instance_offsets[q + 1]; an instance
-# only reaches the frames of its own utterance. Offsets are int64 (Q + 1,).
+# Many utterances are packed one after another: the frames of utterance q
+# are rows frame_offsets[q]:frame_offsets[q + 1] of times/targets, its
+# instances (sorted by centre) instance_offsets[q]:instance_offsets[q + 1];
+# an instance only reaches the frames of its own utterance. Offsets are
+# int64 (Q + 1,). The kernels run a fixed number of chunks of utterances in
+# parallel, each chunk accumulating into its own buffer, summed in order
+# afterwards: results do not depend on thread timing or thread count.
 # ---------------------------------------------------------------------------
+
+from numba import prange  # noqa: E402
 
 _DAM_GRAM_SIGNATURE = (
     "void(float64[::1], int64[::1], int32[::1], float64[::1], float64[::1], float64[::1], "
     "int64[::1], float64[:, ::1], float64[:, ::1], int64, float64, float64, boolean, "
-    "float64[:, ::1], float64[:, :, ::1], float64[:, ::1])"
+    "float64[:, ::1], float64[:, :, ::1], float64[:, ::1], int64)"
 )
 _DAM_LOSS_SIGNATURE = (
     "float64(float64[::1], int64[::1], int32[::1], float64[::1], float64[::1], float64[::1], "
     "int64[::1], float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[::1], float64, "
-    "float64, boolean, float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], "
-    "float64[::1])"
+    "float64, boolean, boolean, float64[:, ::1], float64[:, ::1], float64[:, ::1], "
+    "float64[:, ::1], float64[::1], int64)"
 )
 _CM_LOSS_SIGNATURE = (
     "float64(float64[::1], int64[::1], int32[::1], float64[::1], int64[::1], float64[:, ::1], "
     "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64, "
     "float64[:, ::1], float64[:, ::1], boolean, float64[:, ::1], float64[:, ::1], "
-    "float64[:, ::1], float64[:, ::1])"
+    "float64[:, ::1], float64[:, ::1], int64)"
 )
-_CM_GRAM_SIGNATURE = (
-    "void(float64[::1], int64[::1], int32[::1], float64[::1], int64[::1], float64[:, ::1], "
-    "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64, float64[:, ::1], "
-    "float64[:, :, ::1], float64[:, ::1])"
+_CM_PROJECTED_SIGNATURE = (
+    "float64(float64[::1], int64[::1], int32[::1], float64[::1], int64[::1], float64[:, ::1], "
+    "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64, float64, float64[:, ::1], "
+    "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], "
+    "float64[:, ::1])"
 )
 _MMM_LOSS_SIGNATURE = (
-    "float64(int64[::1], int32[::1], float64[::1], float64[:, ::1], float64[:, ::1], float64, "
-    "int64, float64[:, ::1], float64[:, ::1], boolean, float64[:, ::1], float64[:, ::1])"
+    "float64(int64[::1], int32[::1], float64[::1], float64[:, ::1], float64[:, ::1], float64[::1], "
+    "int64, float64[:, ::1], float64[:, ::1], boolean, float64[:, ::1], float64[:, ::1], int64)"
 )
+_CHOLESKY_SIGNATURE = "void(float64[:, ::1], float64[:, ::1])"
+
+
+@njit(cache=True)
+def _chunks(n_items, n_chunks):
+    """Boundaries (n_chunks + 1,) splitting range(n_items) into near-equal runs."""
+    bounds = np.empty(n_chunks + 1, np.int64)
+    for c in range(n_chunks + 1):
+        bounds[c] = (n_items * c) // n_chunks
+    return bounds
+
+
+#: Utterance chunks of the parallel training kernels. Fixed (not the thread
+#: count) so that results are bit-identical on any machine.
+_TRAIN_CHUNKS = 8
+
+
+#: Below this many frame-channel values a training kernel runs serially:
+#: waking threads costs more than it saves on small inputs (tests, eval).
+_PARALLEL_MIN_WORK = 250_000
+
+
+def _n_chunks(n_items):
+    return int(max(1, min(n_items, _TRAIN_CHUNKS)))
+
+
+def _serial(n_frames, n_channels):
+    return n_frames * n_channels < _PARALLEL_MIN_WORK
 
 
 @njit(cache=True)
@@ -217,37 +252,74 @@ def _max_instances(instance_offsets):
 
 
 @njit(cache=True)
-def _utterance_reach(dspan, j0, j1, max_span, truncation):
-    longest = 0.0
+def _class_support(span_before, span_after, truncation):
+    """Per class: the largest truncated span over channels and sides (in capped durations)."""
+    n_classes, n_channels = span_before.shape
+    support = np.zeros(n_classes)
+    for k in range(n_classes):
+        for c in range(n_channels):
+            support[k] = max(support[k], span_before[k, c], span_after[k, c])
+        support[k] *= truncation
+    return support
+
+
+@njit(cache=True)
+def _window_reach(dspan, j0, j1, support):
+    """Seconds around a frame that can hold an instance reaching it (one utterance)."""
+    reach = 0.0
     for j in range(j0, j1):
-        longest = max(longest, dspan[j])
-    return truncation * max_span * longest
+        reach = max(reach, dspan[j])
+    return reach * support.max()
 
 
-@njit(_DAM_GRAM_SIGNATURE, cache=True)
-def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
-              order, truncation, epsilon, normalised, targets, gram, rhs):
-    """Accumulate the DAM animeme-step normal equations into gram and rhs.
+@njit(_CHOLESKY_SIGNATURE, cache=True)
+def _cholesky_solve(a, b):
+    """Solve a x = b in place for a symmetric positive definite a (n, n):
+    a is overwritten by its Cholesky factor, b (n, r) by x. Raises
+    ValueError when a is not positive definite. Plain loops: for the
+    training's small systems this beats a threaded LAPACK on busy cores."""
+    n = a.shape[0]
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s -= a[j, k] * a[j, k]
+        if not s > 0.0:
+            raise ValueError("matrix is not positive definite")
+        d = math.sqrt(s)
+        a[j, j] = d
+        for i in range(j + 1, n):
+            s = a[i, j]
+            for k in range(j):
+                s -= a[i, k] * a[j, k]
+            a[i, j] = s / d
+    for r in range(b.shape[1]):
+        for i in range(n):
+            s = b[i, r]
+            for k in range(i):
+                s -= a[i, k] * b[k, r]
+            b[i, r] = s / a[i, i]
+        for i in range(n - 1, -1, -1):
+            s = b[i, r]
+            for k in range(i + 1, n):
+                s -= a[k, i] * b[k, r]
+            b[i, r] = s / a[i, i]
 
-    Column 0 of the design is the rest pose (an intercept of ones); column
-    1 + k * (order + 1) + m holds sum_{j: k(j)=k} Dhat_j(t) u_j**m. gram has
-    shape (G, P, P): G = 1 when every channel shares the spans (column 0 of
-    span_before/after is used), else G = C and gram[c] uses channel c's
-    spans. rhs (P, C) += Phi_c^T y_c.
-    """
+
+@njit(cache=True)
+def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before,
+                    span_after, order, truncation, epsilon, normalised, targets, gram, rhs, support):
     n_coef = order + 1
     n_channels = targets.shape[1]
     n_groups = gram.shape[0]
-    max_span = max(span_before.max(), span_after.max())
     most = _max_instances(instance_offsets)
     cols = np.empty(most * n_coef + 1, np.int64)
     vals = np.empty(most * n_coef + 1)
     dom = np.empty(most)
     uu = np.empty(most)
     kk = np.empty(most, np.int64)
-    for q in range(frame_offsets.shape[0] - 1):
+    for q in range(q0, q1):
         j0, j1 = instance_offsets[q], instance_offsets[q + 1]
-        reach = _utterance_reach(dspan, j0, j1, max_span, truncation)
+        reach = _window_reach(dspan, j0, j1, support)
         lo = j0
         for i in range(frame_offsets[q], frame_offsets[q + 1]):
             t = times[i]
@@ -260,17 +332,18 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
                 while j < j1 and mu[j] <= t + reach:
                     dt = t - mu[j]
                     k = cls[j]
-                    if dt <= 0.0:
-                        span = span_before[k, g] * dspan[j]
-                    else:
-                        span = span_after[k, g] * dspan[j]
-                    if abs(dt) <= truncation * span:
-                        d = math.exp(-(dt * dt) / (2.0 * span * span))
-                        dom[na] = d
-                        uu[na] = dt / dur[j]
-                        kk[na] = k
-                        total += d
-                        na += 1
+                    if abs(dt) <= support[k] * dspan[j]:
+                        if dt <= 0.0:
+                            span = span_before[k, g] * dspan[j]
+                        else:
+                            span = span_after[k, g] * dspan[j]
+                        if abs(dt) <= truncation * span:
+                            d = math.exp(-(dt * dt) / (2.0 * span * span))
+                            dom[na] = d
+                            uu[na] = dt / dur[j]
+                            kk[na] = k
+                            total += d
+                            na += 1
                     j += 1
                 scale = 1.0 / (epsilon + total) if normalised else 1.0
                 cols[0] = 0
@@ -296,32 +369,49 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
                         rhs[ca, g] += va * targets[i, g]
 
 
-@njit(_DAM_LOSS_SIGNATURE, cache=True)
-def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
-              span_after, rest, truncation, epsilon, normalised, targets, pred, grad_before,
-              grad_after, grad_lead):
-    """Squared error of DAM against targets, its prediction and gradients.
+@njit(_DAM_GRAM_SIGNATURE, cache=True, parallel=True)
+def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
+              order, truncation, epsilon, normalised, targets, gram, rhs, n_chunks):
+    """Add the DAM animeme-step normal equations to gram and rhs.
 
-    Returns sum (w - y)**2 and writes pred (T, C); adds dE/dlog(sigma) to
-    grad_before/grad_after (K, C) (the span used at dt <= 0 / dt > 0) and
-    dE/dlead to grad_lead[0] (lead shifts every centre earlier). The
-    truncation edge is treated as fixed (its jump is not differentiated).
+    Column 0 of the design is the rest pose (an intercept of ones); column
+    1 + k * (order + 1) + m holds sum_{j: k(j)=k} Dhat_j(t) u_j**m. gram has
+    shape (G, P, P): G = 1 when every channel shares the spans (column 0 of
+    span_before/after is used), else G = C and gram[c] uses channel c's
+    spans. rhs (P, C) += Phi_c^T y_c.
     """
+    support = _class_support(span_before, span_after, truncation)
+    n_utt = frame_offsets.shape[0] - 1
+    bounds = _chunks(n_utt, n_chunks)
+    grams = np.zeros((n_chunks,) + gram.shape)
+    rhss = np.zeros((n_chunks,) + rhs.shape)
+    for c in prange(n_chunks):
+        _dam_gram_chunk(bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan,
+                        instance_offsets, span_before, span_after, order, truncation, epsilon,
+                        normalised, targets, grams[c], rhss[c], support)
+    for c in range(n_chunks):
+        gram += grams[c]
+        rhs += rhss[c]
+
+
+@njit(cache=True)
+def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
+                    span_before, span_after, rest, truncation, epsilon, normalised, want_lead, targets,
+                    pred, grad_before, grad_after, support):
     n_coef = coef.shape[1]
     n_channels = coef.shape[2]
-    max_span = max(span_before.max(), span_after.max())
     most = _max_instances(instance_offsets)
     dom = np.zeros((most, n_channels))
     amp = np.empty((most, n_channels))
-    slope = np.empty((most, n_channels))
+    slope = np.zeros((most, n_channels))
     ratio = np.empty((most, n_channels))  # dt**2 / span**2
     dts = np.empty(most)
     kk = np.empty(most, np.int64)
     loss = 0.0
     lead = 0.0
-    for q in range(frame_offsets.shape[0] - 1):
+    for q in range(q0, q1):
         j0, j1 = instance_offsets[q], instance_offsets[q + 1]
-        reach = _utterance_reach(dspan, j0, j1, max_span, truncation)
+        reach = _window_reach(dspan, j0, j1, support)
         lo = j0
         for i in range(frame_offsets[q], frame_offsets[q + 1]):
             t = times[i]
@@ -332,7 +422,9 @@ def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
             while j < j1 and mu[j] <= t + reach:
                 dt = t - mu[j]
                 k = cls[j]
-                u = dt / dur[j]
+                if abs(dt) > support[k] * dspan[j]:
+                    j += 1
+                    continue
                 last_span = -1.0
                 last_d = 0.0
                 any_inside = False
@@ -341,25 +433,32 @@ def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
                         span = span_before[k, c] * dspan[j]
                     else:
                         span = span_after[k, c] * dspan[j]
-                    if abs(dt) <= truncation * span:
-                        if span != last_span:
-                            last_span = span
+                    if span != last_span:
+                        last_span = span
+                        if abs(dt) <= truncation * span:
                             last_d = math.exp(-(dt * dt) / (2.0 * span * span))
-                        dom[na, c] = last_d
-                        ratio[na, c] = (dt * dt) / (span * span)
-                        any_inside = True
-                    else:
-                        dom[na, c] = 0.0
-                        ratio[na, c] = 0.0
+                        else:
+                            last_d = 0.0
+                    dom[na, c] = last_d
+                    ratio[na, c] = (dt * dt) / (span * span)
+                    any_inside = any_inside or last_d > 0.0
                 if any_inside:
-                    for c in range(n_channels):
-                        p = coef[k, n_coef - 1, c]
-                        dp = 0.0
+                    u = dt / dur[j]
+                    if want_lead:
+                        for c in range(n_channels):
+                            p = coef[k, n_coef - 1, c]
+                            dp = 0.0
+                            for m in range(n_coef - 2, -1, -1):
+                                dp = dp * u + p
+                                p = p * u + coef[k, m, c]
+                            amp[na, c] = p
+                            slope[na, c] = dp / dur[j]
+                    else:
+                        for c in range(n_channels):
+                            amp[na, c] = coef[k, n_coef - 1, c]
                         for m in range(n_coef - 2, -1, -1):
-                            dp = dp * u + p
-                            p = p * u + coef[k, m, c]
-                        amp[na, c] = p
-                        slope[na, c] = dp / dur[j]
+                            for c in range(n_channels):
+                                amp[na, c] = amp[na, c] * u + coef[k, m, c]
                     dts[na] = dt
                     kk[na] = k
                     na += 1
@@ -387,41 +486,68 @@ def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
                         dwdd = (amp[a, c] - offset) * inv
                     else:
                         dwdd = amp[a, c]
-                    g = gw * dwdd * d
+                    g = gw * dwdd * d * ratio[a, c]  # dD/dlog(sigma) = D dt^2 / span^2
                     if dts[a] <= 0.0:
-                        grad_before[kk[a], c] += g * ratio[a, c]
+                        grad_before[kk[a], c] += g
                     else:
-                        grad_after[kk[a], c] += g * ratio[a, c]
-                    # d(dt)/d(lead) = 1; dD/d(dt) = -D dt / span**2
-                    if dts[a] != 0.0:
-                        lead -= g * ratio[a, c] / dts[a]
-                    lead += gw * d * slope[a, c] * inv
-    grad_lead[0] += lead
+                        grad_after[kk[a], c] += g
+                    if want_lead:
+                        # d(dt)/d(lead) = 1, dD/d(dt) = -D dt / span^2, dA/d(dt) = A'(u) / dur
+                        if dts[a] != 0.0:
+                            lead -= g / dts[a]
+                        lead += gw * d * slope[a, c] * inv
+    return loss, lead
+
+
+@njit(_DAM_LOSS_SIGNATURE, cache=True, parallel=True)
+def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
+              span_after, rest, truncation, epsilon, normalised, want_lead, targets, pred, grad_before,
+              grad_after, grad_lead, n_chunks):
+    """Squared error of DAM against targets, its prediction and gradients.
+
+    Returns sum (w - y)**2 and writes pred (T, C); adds dE/dlog(sigma) to
+    grad_before/grad_after (K, C) (the span used at dt <= 0 / dt > 0) and,
+    when want_lead, dE/dlead to grad_lead[0] (lead shifts every centre
+    earlier). The truncation edge is held fixed (its jump is not
+    differentiated).
+    """
+    support = _class_support(span_before, span_after, truncation)
+    n_utt = frame_offsets.shape[0] - 1
+    bounds = _chunks(n_utt, n_chunks)
+    befores = np.zeros((n_chunks,) + grad_before.shape)
+    afters = np.zeros((n_chunks,) + grad_after.shape)
+    losses = np.zeros(n_chunks)
+    leads = np.zeros(n_chunks)
+    for c in prange(n_chunks):
+        losses[c], leads[c] = _dam_loss_chunk(
+            bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan, instance_offsets,
+            coef, span_before, span_after, rest, truncation, epsilon, normalised, want_lead, targets,
+            pred, befores[c], afters[c], support)
+    loss = 0.0
+    for c in range(n_chunks):
+        grad_before += befores[c]
+        grad_after += afters[c]
+        grad_lead[0] += leads[c]
+        loss += losses[c]
     return loss
 
 
-@njit(_CM_LOSS_SIGNATURE, cache=True)
-def _cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
-             target, power, targets, pred, want_grad, grad_alpha, grad_back, grad_fwd, grad_offset):
-    """Cohen-Massaro: F(t) = sum_s D_s T_s / sum_s D_s per channel.
-
-    D_s,c(t) = alpha[k,c] exp(-theta[k,c] |tau|**power), tau = t - mu_s -
-    offset[k,c], theta_back for tau < 0 and theta_fwd for tau >= 0; every
-    segment of an utterance reaches all its frames (no truncation). Returns
-    sum (F - y)**2 and writes pred; with want_grad adds dE/dlog(alpha),
-    dE/dlog(theta_back), dE/dlog(theta_fwd) and dE/d(offset) (K, C).
-    """
+@njit(cache=True)
+def _cm_loss_chunk(q0, q1, times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back,
+                   theta_fwd, offset, target, power, targets, pred, want_grad, grad_alpha, grad_back,
+                   grad_fwd, grad_offset):
     n_channels = alpha.shape[1]
     most = _max_instances(instance_offsets)
     dom = np.empty((most, n_channels))
     expo = np.empty((most, n_channels))  # theta |tau|**power
-    dtau = np.empty((most, n_channels))  # d(theta |tau|**power)/d(offset)
+    dexp = np.empty((most, n_channels))  # d(theta |tau|**power)/d(offset)
     loss = 0.0
-    for q in range(frame_offsets.shape[0] - 1):
+    for q in range(q0, q1):
         j0, j1 = instance_offsets[q], instance_offsets[q + 1]
+        n = j1 - j0
         for i in range(frame_offsets[q], frame_offsets[q + 1]):
             t = times[i]
-            for a in range(j1 - j0):
+            for a in range(n):
                 j = j0 + a
                 k = cls[j]
                 for c in range(n_channels):
@@ -436,12 +562,12 @@ def _cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back,
                         e = theta * xp
                         de = 0.0 if x == 0.0 else -theta * power * xp / tau
                     expo[a, c] = e
-                    dtau[a, c] = de
+                    dexp[a, c] = de
                     dom[a, c] = alpha[k, c] * math.exp(-e)
             for c in range(n_channels):
                 numerator = 0.0
                 denominator = 1e-300
-                for a in range(j1 - j0):
+                for a in range(n):
                     numerator += dom[a, c] * target[cls[j0 + a], c]
                     denominator += dom[a, c]
                 f = numerator / denominator
@@ -449,54 +575,192 @@ def _cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back,
                 r = f - targets[i, c]
                 loss += r * r
                 if want_grad and r != 0.0:
-                    for a in range(j1 - j0):
+                    for a in range(n):
                         k = cls[j0 + a]
                         g = 2.0 * r * (target[k, c] - f) / denominator * dom[a, c]
                         grad_alpha[k, c] += g
-                        tau = t - mu[j0 + a] - offset[k, c]
-                        if tau < 0.0:
+                        if t - mu[j0 + a] - offset[k, c] < 0.0:
                             grad_back[k, c] -= g * expo[a, c]
                         else:
                             grad_fwd[k, c] -= g * expo[a, c]
-                        grad_offset[k, c] -= g * dtau[a, c]
+                        grad_offset[k, c] -= g * dexp[a, c]
     return loss
 
 
-@njit(_CM_GRAM_SIGNATURE, cache=True)
-def _cm_gram(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
-             power, targets, gram, rhs):
-    """Per-channel normal equations of the Cohen-Massaro targets (dominances
-    fixed): gram (C, K, K) += Phi_c^T Phi_c, rhs (K, C) += Phi_c^T y_c with
-    Phi_c[i, k] = sum_{s: k(s)=k} D_s,c(t_i) / sum_s D_s,c(t_i). Normalised
-    weights below 1e-12 are skipped (they change nothing at double precision
-    that matters for the fit)."""
-    n_channels = alpha.shape[1]
+@njit(_CM_LOSS_SIGNATURE, cache=True, parallel=True)
+def _cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
+             target, power, targets, pred, want_grad, grad_alpha, grad_back, grad_fwd, grad_offset,
+             n_chunks):
+    """Cohen-Massaro: F(t) = sum_s D_s T_s / sum_s D_s per channel.
+
+    D_s,c(t) = alpha[k,c] exp(-theta[k,c] |tau|**power), tau = t - mu_s -
+    offset[k,c], theta_back for tau < 0 and theta_fwd for tau >= 0; every
+    segment of an utterance reaches all its frames (no truncation). Returns
+    sum (F - y)**2 and writes pred; with want_grad adds dE/dlog(alpha),
+    dE/dlog(theta_back), dE/dlog(theta_fwd) and dE/d(offset) (K, C).
+    """
+    n_utt = frame_offsets.shape[0] - 1
+    bounds = _chunks(n_utt, n_chunks)
+    shape = (n_chunks,) + alpha.shape
+    ga, gb, gf, go = np.zeros(shape), np.zeros(shape), np.zeros(shape), np.zeros(shape)
+    losses = np.zeros(n_chunks)
+    for c in prange(n_chunks):
+        losses[c] = _cm_loss_chunk(bounds[c], bounds[c + 1], times, frame_offsets, cls, mu,
+                                   instance_offsets, alpha, theta_back, theta_fwd, offset, target,
+                                   power, targets, pred, want_grad, ga[c], gb[c], gf[c], go[c])
+    loss = 0.0
+    for c in range(n_chunks):
+        grad_alpha += ga[c]
+        grad_back += gb[c]
+        grad_fwd += gf[c]
+        grad_offset += go[c]
+        loss += losses[c]
+    return loss
+
+
+#: Normalised Cohen-Massaro weights below this are left out of the targets'
+#: normal equations (exponential tails make every segment of an utterance
+#: "present" otherwise, at ~19^2 pairs per frame and channel).
+_CM_WEIGHT_CUT = 1e-7
+
+
+@njit(cache=True)
+def _cm_channel(c, times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd,
+                offset, power, ridge, targets, pred, target, grad_alpha, grad_back, grad_fwd,
+                grad_offset):
+    """One channel of :func:`_cm_projected`; writes only column c of the outputs."""
+    n_classes = alpha.shape[0]
+    n_frames = times.shape[0]
     most = _max_instances(instance_offsets)
-    dom = np.empty(most)
+    dom = np.empty((n_frames, most))
+    expo = np.empty((n_frames, most))  # theta |tau|**power
+    dexp = np.empty((n_frames, most))  # its derivative by the offset
+    total = np.empty(n_frames)
+    gram = np.zeros((n_classes, n_classes))
+    rhs = np.zeros((n_classes, 1))
+    vals = np.empty(most)
+    ks = np.empty(most, np.int64)
+    for q in range(frame_offsets.shape[0] - 1):
+        j0, j1 = instance_offsets[q], instance_offsets[q + 1]
+        f0, f1 = frame_offsets[q], frame_offsets[q + 1]
+        # Evenly spaced frames and c = 1: along each side of a segment the
+        # dominance is a geometric sequence, one exp per side instead of per frame.
+        step = times[f0 + 1] - times[f0] if f1 - f0 > 1 else 0.0
+        even = power == 1.0 and step > 0.0
+        for i in range(f0 + 1, f1):
+            if abs(times[i] - times[i - 1] - step) > 1e-9 * step:
+                even = False
+        for a in range(j1 - j0):
+            k = cls[j0 + a]
+            centre = mu[j0 + a] + offset[k, c]
+            if even:
+                ratio_back = math.exp(-theta_back[k, c] * step)
+                ratio_fwd = math.exp(-theta_fwd[k, c] * step)
+                first = f0 + int(math.ceil((centre - times[f0]) / step))  # first frame with tau >= 0 (roughly)
+                first = min(max(first, f0), f1)
+                while first > f0 and times[first - 1] - centre >= 0.0:
+                    first -= 1
+                while first < f1 and times[first] - centre < 0.0:
+                    first += 1
+                if first < f1:
+                    e = math.exp(-theta_fwd[k, c] * (times[first] - centre))
+                    for i in range(first, f1):
+                        dom[i, a] = alpha[k, c] * e
+                        e *= ratio_fwd
+                if first > f0:
+                    e = math.exp(-theta_back[k, c] * (centre - times[first - 1]))
+                    for i in range(first - 1, f0 - 1, -1):
+                        dom[i, a] = alpha[k, c] * e
+                        e *= ratio_back
+            for i in range(f0, f1):
+                tau = times[i] - centre
+                theta = theta_back[k, c] if tau < 0.0 else theta_fwd[k, c]
+                x = abs(tau)
+                if power == 1.0:
+                    e = theta * x
+                    de = -theta if tau > 0.0 else (theta if tau < 0.0 else 0.0)
+                else:
+                    xp = x**power
+                    e = theta * xp
+                    de = 0.0 if x == 0.0 else -theta * power * xp / tau
+                if not even:
+                    dom[i, a] = alpha[k, c] * math.exp(-e)
+                expo[i, a] = e
+                dexp[i, a] = de
+        for i in range(f0, f1):
+            s = 1e-300
+            for a in range(j1 - j0):
+                s += dom[i, a]
+            total[i] = s
+        for i in range(f0, f1):
+            s = total[i]
+            # Only the weights that matter enter the pairs (a few per frame).
+            na = 0
+            for a in range(j1 - j0):
+                v = dom[i, a] / s
+                if v >= _CM_WEIGHT_CUT:
+                    vals[na] = v
+                    ks[na] = cls[j0 + a]
+                    na += 1
+            for a in range(na):
+                rhs[ks[a], 0] += vals[a] * targets[i, c]
+                for b in range(na):
+                    gram[ks[a], ks[b]] += vals[a] * vals[b]
+    for k in range(n_classes):
+        gram[k, k] += ridge
+    _cholesky_solve(gram, rhs)
+    loss = 0.0
+    for k in range(n_classes):
+        target[k, c] = rhs[k, 0]
+        loss += ridge * rhs[k, 0] * rhs[k, 0]
     for q in range(frame_offsets.shape[0] - 1):
         j0, j1 = instance_offsets[q], instance_offsets[q + 1]
         for i in range(frame_offsets[q], frame_offsets[q + 1]):
-            t = times[i]
-            for c in range(n_channels):
-                total = 1e-300
-                for a in range(j1 - j0):
-                    j = j0 + a
-                    k = cls[j]
-                    tau = t - mu[j] - offset[k, c]
-                    theta = theta_back[k, c] if tau < 0.0 else theta_fwd[k, c]
-                    d = alpha[k, c] * math.exp(-theta * abs(tau) ** power)
-                    dom[a] = d
-                    total += d
-                for a in range(j1 - j0):
-                    va = dom[a] / total
-                    if va < 1e-12:
-                        continue
-                    ka = cls[j0 + a]
-                    rhs[ka, c] += va * targets[i, c]
-                    for b in range(j1 - j0):
-                        vb = dom[b] / total
-                        if vb >= 1e-12:
-                            gram[c, ka, cls[j0 + b]] += va * vb
+            numerator = 0.0
+            for a in range(j1 - j0):
+                numerator += dom[i, a] * rhs[cls[j0 + a], 0]
+            f = numerator / total[i]
+            pred[i, c] = f
+            r = f - targets[i, c]
+            loss += r * r
+            if r == 0.0:
+                continue
+            for a in range(j1 - j0):
+                k = cls[j0 + a]
+                g = 2.0 * r * (rhs[k, 0] - f) / total[i] * dom[i, a]
+                grad_alpha[k, c] += g
+                if dexp[i, a] > 0.0 or (dexp[i, a] == 0.0 and times[i] - mu[j0 + a] - offset[k, c] < 0.0):
+                    grad_back[k, c] -= g * expo[i, a]
+                else:
+                    grad_fwd[k, c] -= g * expo[i, a]
+                grad_offset[k, c] -= g * dexp[i, a]
+    return loss
+
+
+@njit(_CM_PROJECTED_SIGNATURE, cache=True, parallel=True)
+def _cm_projected(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd,
+                  offset, power, ridge, targets, pred, target, grad_alpha, grad_back, grad_fwd,
+                  grad_offset):
+    """Cohen-Massaro with its targets solved: the projected objective.
+
+    Per channel (in parallel), with the dominances fixed, the targets solve
+    the ridge least squares ``(Phi^T Phi + ridge I) T = Phi^T y`` (Phi[i, k]
+    = sum_{s: k(s)=k} D_s / sum_s D_s; normalised weights below
+    _CM_WEIGHT_CUT = 1e-7 are left out of Phi^T Phi, a change below what the
+    fit resolves); then the
+    error ``sum (F - y)**2 + ridge ||T||**2`` and its gradients by
+    log(alpha), log(theta_back), log(theta_fwd) and the offset are added
+    (T held at its optimum: by the envelope theorem these are the gradients
+    of the projected objective). Writes pred (T, C) and target (K, C);
+    returns the error.
+    """
+    n_channels = alpha.shape[1]
+    losses = np.zeros(n_channels)
+    for c in prange(n_channels):
+        losses[c] = _cm_channel(c, times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back,
+                                theta_fwd, offset, power, ridge, targets, pred, target, grad_alpha,
+                                grad_back, grad_fwd, grad_offset)
+    return losses.sum()
 
 
 @njit(cache=True)
@@ -519,7 +783,7 @@ def _banded_cholesky(band, order):
 
 @njit(cache=True)
 def _banded_cholesky_solve(band, order, x):
-    """Solve L L^T x = b in place (x holds b) with the factor from _banded_cholesky."""
+    """Solve L L^T x = b in place (x holds b) with the factor of _banded_cholesky."""
     n = band.shape[1]
     for i in range(n):
         s = x[i]
@@ -533,20 +797,14 @@ def _banded_cholesky_solve(band, order, x):
         x[i] = s / band[0, i]
 
 
-@njit(_MMM_LOSS_SIGNATURE, cache=True)
-def _mmm_loss(frame_offsets, labels, weights, means, precision, smoothing, order, targets, pred,
-              want_grad, grad_means, grad_log_precision):
-    """MMM trajectories (Ezzat et al. 2002), per utterance and channel:
-    (D S D + lambda W^T W) y = D S D m, W the difference operator of the
-    given order (1 or 2), D = diag(weights), S = diag(precision[label]),
-    m = means[label]. Writes pred (T, C), returns sum (y - z)**2 against
-    targets z; with want_grad adds dE/dmeans and dE/dlog(precision) (K, C).
-    """
+@njit(cache=True)
+def _mmm_loss_chunk(q0, q1, frame_offsets, labels, weights, means, precision, smoothing, order,
+                    targets, pred, want_grad, grad_means, grad_log_precision):
     n_channels = means.shape[1]
     longest = 0
-    for q in range(frame_offsets.shape[0] - 1):
+    for q in range(q0, q1):
         longest = max(longest, frame_offsets[q + 1] - frame_offsets[q])
-    # Pascal coefficients of the difference operator: order 1 -> (-1, 1), 2 -> (1, -2, 1).
+    # Coefficients of the difference operator: order 1 -> (-1, 1), 2 -> (1, -2, 1).
     stencil = np.zeros(order + 1)
     stencil[0] = 1.0
     for p in range(1, order + 1):  # convolve with (-1, 1) order times
@@ -557,19 +815,19 @@ def _mmm_loss(frame_offsets, labels, weights, means, precision, smoothing, order
     x = np.empty(longest)
     g = np.empty(longest)
     loss = 0.0
-    for q in range(frame_offsets.shape[0] - 1):
+    for q in range(q0, q1):
         f0 = frame_offsets[q]
         n = frame_offsets[q + 1] - f0
         if n == 0:
             continue
+        bnd = band[:, :n]
         for c in range(n_channels):
-            bnd = band[:, :n]
             bnd[:, :] = 0.0
-            # lambda W^T W: each row r of W touches frames r..r+order.
+            # lambda W^T W: row r of W touches frames r .. r + order.
             for r in range(n - order):
                 for a in range(order + 1):
                     for b in range(a + 1):
-                        bnd[a - b, r + a] += smoothing * stencil[a] * stencil[b]
+                        bnd[a - b, r + a] += smoothing[c] * stencil[a] * stencil[b]
             for i in range(n):
                 k = labels[f0 + i]
                 wsq = weights[f0 + i] * weights[f0 + i] * precision[k, c]
@@ -583,13 +841,41 @@ def _mmm_loss(frame_offsets, labels, weights, means, precision, smoothing, order
                 loss += r * r
                 g[i] = 2.0 * r
             if want_grad:
-                # dE/dm = B A^-1 (dE/dy); dE/ds_k = sum_{i: k} (A^-1 dE/dy)_i D_ii^2 (m_k - y_i)
+                # y = A^-1 B m, A = B + lambda W^T W, B = D S D:
+                # dE/dm_k = sum_{i: k} (A^-1 g)_i B_ii, dE/ds_k = sum_{i: k} (A^-1 g)_i D_ii^2 (m_k - y_i)
                 _banded_cholesky_solve(bnd, order, g[:n])
                 for i in range(n):
                     k = labels[f0 + i]
                     w2 = weights[f0 + i] * weights[f0 + i]
                     grad_means[k, c] += g[i] * w2 * precision[k, c]
                     grad_log_precision[k, c] += g[i] * w2 * (means[k, c] - x[i]) * precision[k, c]
+    return loss
+
+
+@njit(_MMM_LOSS_SIGNATURE, cache=True, parallel=True)
+def _mmm_loss(frame_offsets, labels, weights, means, precision, smoothing, order, targets, pred,
+              want_grad, grad_means, grad_log_precision, n_chunks):
+    """MMM trajectories (Ezzat et al. 2002), per utterance and channel:
+    (D S D + lambda W^T W) y = D S D m, W the difference operator of the
+    given order (1 or 2), D = diag(weights), S = diag(precision[label]),
+    m = means[label], lambda = smoothing[c], solved by a banded Cholesky
+    factorisation in O(T).
+    Writes pred (T, C), returns sum (y - z)**2 against targets z; with
+    want_grad adds dE/dmeans and dE/dlog(precision) (K, C).
+    """
+    n_utt = frame_offsets.shape[0] - 1
+    bounds = _chunks(n_utt, n_chunks)
+    gm = np.zeros((n_chunks,) + means.shape)
+    gp = np.zeros((n_chunks,) + means.shape)
+    losses = np.zeros(n_chunks)
+    for c in prange(n_chunks):
+        losses[c] = _mmm_loss_chunk(bounds[c], bounds[c + 1], frame_offsets, labels, weights, means,
+                                    precision, smoothing, order, targets, pred, want_grad, gm[c], gp[c])
+    loss = 0.0
+    for c in range(n_chunks):
+        grad_means += gm[c]
+        grad_log_precision += gp[c]
+        loss += losses[c]
     return loss
 
 
@@ -600,7 +886,39 @@ def _f64(a, ndim):
     a = np.ascontiguousarray(a, dtype=np.float64)
     if a.ndim != ndim:
         raise ValueError(f"expected a {ndim}-D array, got shape {a.shape}")
+    if not a.flags.writeable:  # the signatures take mutable arrays (model arrays are read-only)
+        a = a.copy()
     return a
+
+
+def _i64(a):
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def _i32(a):
+    return np.ascontiguousarray(a, dtype=np.int32)
+
+
+def _check_packed(times, frame_offsets, instance_offsets, n_instances):
+    if frame_offsets.shape != instance_offsets.shape or frame_offsets.ndim != 1:
+        raise ValueError("frame_offsets and instance_offsets must be 1-D of equal length (Q + 1)")
+    if frame_offsets[0] != 0 or frame_offsets[-1] != times.shape[0] or np.any(np.diff(frame_offsets) < 0):
+        raise ValueError("frame_offsets must rise from 0 to the number of frames")
+    if instance_offsets[0] != 0 or instance_offsets[-1] != n_instances or np.any(np.diff(instance_offsets) < 0):
+        raise ValueError("instance_offsets must rise from 0 to the number of instances")
+
+
+def cholesky_solve(a, b):
+    """x [shape=(n,) or (n, r)] solving a x = b for a symmetric positive
+    definite a (n, n). Raises ValueError if a is not positive definite."""
+    a = np.array(a, dtype=np.float64, order="C")
+    b = np.asarray(b, dtype=np.float64)
+    vector = b.ndim == 1
+    x = np.array(b.reshape(b.shape[0], -1), dtype=np.float64, order="C")
+    if a.ndim != 2 or a.shape[0] != a.shape[1] or x.shape[0] != a.shape[0]:
+        raise ValueError(f"shapes do not match: a {a.shape}, b {b.shape}")
+    _cholesky_solve(a, x)
+    return x[:, 0] if vector else x
 
 
 def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
@@ -612,21 +930,28 @@ def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     gram : np.ndarray [shape=(G, P, P)], G = 1 if channel_shared else C, P = 1 + K (order + 1)
     rhs : np.ndarray [shape=(P, C)]
     """
+    times, targets = _f64(times, 1), _f64(targets, 2)
+    frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
+    mu = _f64(mu, 1)
+    _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
     span_before, span_after = _f64(span_before, 2), _f64(span_after, 2)
-    targets = _f64(targets, 2)
     n_params = 1 + span_before.shape[0] * (order + 1)
     groups = 1 if channel_shared else targets.shape[1]
     gram = np.zeros((groups, n_params, n_params))
     rhs = np.zeros((n_params, targets.shape[1]))
-    _dam_gram(_f64(times, 1), np.ascontiguousarray(frame_offsets, np.int64), np.ascontiguousarray(cls, np.int32),
-              _f64(mu, 1), _f64(dur, 1), _f64(dspan, 1), np.ascontiguousarray(instance_offsets, np.int64),
-              span_before, span_after, int(order), float(truncation), float(epsilon), bool(normalised),
-              targets, gram, rhs)
+    args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets,
+            span_before, span_after, int(order), float(truncation), float(epsilon), bool(normalised),
+            targets, gram, rhs)
+    if _serial(*targets.shape):
+        _dam_gram_chunk(0, frame_offsets.shape[0] - 1, *args,
+                        _class_support(span_before, span_after, float(truncation)))
+    else:
+        _dam_gram(*args, _n_chunks(frame_offsets.shape[0] - 1))
     return gram, rhs
 
 
 def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
-                   span_after, rest, *, truncation, epsilon, normalised, targets):
+                   span_after, rest, *, truncation, epsilon, normalised, targets, want_lead=True):
     """DAM squared error, prediction and gradients (see :func:`_dam_loss`).
 
     Returns
@@ -634,19 +959,25 @@ def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     loss : float
     pred : np.ndarray [shape=(T, C)]
     grad_before, grad_after : np.ndarray [shape=(K, C)], dE/dlog(sigma)
-    grad_lead : float, dE/dlead (seconds^-1)
+    grad_lead : float, dE/dlead (per second; 0 unless want_lead)
     """
-    coef = _f64(coef, 3)
-    targets = _f64(targets, 2)
+    times, targets, coef = _f64(times, 1), _f64(targets, 2), _f64(coef, 3)
+    frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
+    mu = _f64(mu, 1)
+    _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
     pred = np.empty_like(targets)
     grad_before = np.zeros((coef.shape[0], coef.shape[2]))
     grad_after = np.zeros_like(grad_before)
+    span_before, span_after = _f64(span_before, 2), _f64(span_after, 2)
+    args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets, coef,
+            span_before, span_after, _f64(rest, 1), float(truncation), float(epsilon), bool(normalised),
+            bool(want_lead), targets, pred, grad_before, grad_after)
+    if _serial(*targets.shape):
+        loss, lead = _dam_loss_chunk(0, frame_offsets.shape[0] - 1, *args,
+                                     _class_support(span_before, span_after, float(truncation)))
+        return loss, pred, grad_before, grad_after, float(lead)
     grad_lead = np.zeros(1)
-    loss = _dam_loss(_f64(times, 1), np.ascontiguousarray(frame_offsets, np.int64),
-                     np.ascontiguousarray(cls, np.int32), _f64(mu, 1), _f64(dur, 1), _f64(dspan, 1),
-                     np.ascontiguousarray(instance_offsets, np.int64), coef, _f64(span_before, 2),
-                     _f64(span_after, 2), _f64(rest, 1), float(truncation), float(epsilon),
-                     bool(normalised), targets, pred, grad_before, grad_after, grad_lead)
+    loss = _dam_loss(*args, grad_lead, _n_chunks(frame_offsets.shape[0] - 1))
     return loss, pred, grad_before, grad_after, float(grad_lead[0])
 
 
@@ -657,49 +988,73 @@ def train_cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_
     Returns (loss, pred (T, C), grad_log_alpha, grad_log_theta_back,
     grad_log_theta_fwd, grad_offset), the gradients (K, C).
     """
-    alpha = _f64(alpha, 2)
-    targets = _f64(targets, 2)
+    times, targets, alpha = _f64(times, 1), _f64(targets, 2), _f64(alpha, 2)
+    frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
+    mu = _f64(mu, 1)
+    _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
     pred = np.empty_like(targets)
     grads = [np.zeros_like(alpha) for _ in range(4)]
-    loss = _cm_loss(_f64(times, 1), np.ascontiguousarray(frame_offsets, np.int64),
-                    np.ascontiguousarray(cls, np.int32), _f64(mu, 1),
-                    np.ascontiguousarray(instance_offsets, np.int64), alpha, _f64(theta_back, 2),
-                    _f64(theta_fwd, 2), _f64(offset, 2), _f64(target, 2), float(power), targets, pred,
-                    bool(want_grad), *grads)
+    args = (times, frame_offsets, _i32(cls), mu, instance_offsets, alpha, _f64(theta_back, 2),
+            _f64(theta_fwd, 2), _f64(offset, 2), _f64(target, 2), float(power), targets, pred,
+            bool(want_grad), *grads)
+    if _serial(*targets.shape):
+        loss = _cm_loss_chunk(0, frame_offsets.shape[0] - 1, *args)
+    else:
+        loss = _cm_loss(*args, _n_chunks(frame_offsets.shape[0] - 1))
     return (loss, pred, *grads)
 
 
-def train_cm_gram(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
-                  *, power, targets):
-    """Per-channel normal equations of the Cohen-Massaro targets: gram (C, K, K), rhs (K, C)."""
-    alpha = _f64(alpha, 2)
-    targets = _f64(targets, 2)
-    n_classes, n_channels = alpha.shape
-    gram = np.zeros((n_channels, n_classes, n_classes))
-    rhs = np.zeros((n_classes, n_channels))
-    _cm_gram(_f64(times, 1), np.ascontiguousarray(frame_offsets, np.int64), np.ascontiguousarray(cls, np.int32),
-             _f64(mu, 1), np.ascontiguousarray(instance_offsets, np.int64), alpha, _f64(theta_back, 2),
-             _f64(theta_fwd, 2), _f64(offset, 2), float(power), targets, gram, rhs)
-    return gram, rhs
+def train_cm_projected(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd,
+                       offset, *, power, ridge, targets):
+    """The Cohen-Massaro projected objective (see :func:`_cm_projected`).
+
+    Returns (loss, pred (T, C), target (K, C), grad_log_alpha,
+    grad_log_theta_back, grad_log_theta_fwd, grad_offset), gradients (K, C).
+    """
+    times, targets, alpha = _f64(times, 1), _f64(targets, 2), _f64(alpha, 2)
+    frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
+    mu = _f64(mu, 1)
+    _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
+    pred = np.empty_like(targets)
+    target = np.empty_like(alpha)
+    grads = [np.zeros_like(alpha) for _ in range(4)]
+    args = (times, frame_offsets, _i32(cls), mu, instance_offsets, alpha, _f64(theta_back, 2),
+            _f64(theta_fwd, 2), _f64(offset, 2), float(power), float(ridge), targets, pred, target, *grads)
+    if _serial(*targets.shape):
+        loss = sum(_cm_channel(c, *args) for c in range(alpha.shape[1]))
+    else:
+        loss = _cm_projected(*args)
+    return (loss, pred, target, *grads)
 
 
 def train_mmm_loss(frame_offsets, labels, weights, means, precision, *, smoothing, order, targets,
                    want_grad=True):
     """MMM trajectories, squared error and gradients (see :func:`_mmm_loss`).
 
+    smoothing is lambda, one value or one per channel (C,).
+
     Returns (loss, pred (T, C), grad_means (K, C), grad_log_precision (K, C)).
     """
     if order not in (1, 2):
         raise ValueError(f"difference order must be 1 or 2, got {order!r}")
-    means = _f64(means, 2)
-    targets = _f64(targets, 2)
+    frame_offsets = _i64(frame_offsets)
+    targets, means = _f64(targets, 2), _f64(means, 2)
+    smoothing = np.array(np.broadcast_to(np.asarray(smoothing, np.float64), (means.shape[1],)))
+    if frame_offsets[0] != 0 or frame_offsets[-1] != targets.shape[0] or np.any(np.diff(frame_offsets) < 0):
+        raise ValueError("frame_offsets must rise from 0 to the number of frames")
     pred = np.empty_like(targets)
     grad_means = np.zeros_like(means)
     grad_log_precision = np.zeros_like(means)
-    loss = _mmm_loss(np.ascontiguousarray(frame_offsets, np.int64), np.ascontiguousarray(labels, np.int32),
-                     _f64(weights, 1), means, _f64(precision, 2), float(smoothing), int(order), targets,
-                     pred, bool(want_grad), grad_means, grad_log_precision)
+    args = (frame_offsets, _i32(labels), _f64(weights, 1), means, _f64(precision, 2), smoothing, int(order),
+            targets, pred, bool(want_grad), grad_means, grad_log_precision)
+    if _serial(*targets.shape):
+        loss = _mmm_loss_chunk(0, frame_offsets.shape[0] - 1, *args)
+    else:
+        loss = _mmm_loss(*args, _n_chunks(frame_offsets.shape[0] - 1))
     return loss, pred, grad_means, grad_log_precision
 
 
-__all__ += ["train_dam_gram", "train_dam_loss", "train_cm_loss", "train_cm_gram", "train_mmm_loss"]
+__all__ += [
+    "cholesky_solve", "train_dam_gram", "train_dam_loss", "train_cm_loss", "train_cm_projected",
+    "train_mmm_loss",
+]

@@ -133,3 +133,91 @@ def test_say_nothing_is_a_clean_error():
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 1
     assert "dam-live say: error:" in err.decode()
+
+
+async def collect_messages(url: str, *, until_type: str | None = None, on_audio=None) -> list[dict]:
+    """Every JSON message until the server closes (or one of type *until_type*)."""
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import ConnectionClosed
+
+    messages = []
+    async with connect(url, max_size=None) as client:
+        try:
+            while True:
+                message = json.loads(await asyncio.wait_for(client.recv(), 10))
+                messages.append(message)
+                if message["type"] == "audio" and on_audio is not None:
+                    on_audio()
+                if message["type"] == until_type:
+                    break
+        except ConnectionClosed:
+            pass
+    return messages
+
+
+def test_say_sends_the_speech_audio_to_ws_clients(tmp_path):
+    from dam_live.wire.frames import decode_audio_message
+
+    wav_path = tmp_path / "out.wav"
+    proc = start("say", "Hello, my name is map.", "--ws", "127.0.0.1:0", "--wait-client", "20", "--quiet",
+                 "--wav", str(wav_path))  # --audio auto: to the WebSocket clients
+    try:
+        match, _ = read_stderr_until(proc, r"frames on (ws://127\.0\.0\.1:\d+/)")
+        messages = asyncio.run(collect_messages(match.group(1)))
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err.decode()
+    start_time = float(re.search(r"utterance starts at stream time ([\d.]+) s", err.decode()).group(1))
+    audio = [m for m in messages if m["type"] == "audio"]
+    assert len(audio) == 1  # ~2 s of 22 050 Hz int16 fits one chunk
+    chunk = decode_audio_message(json.dumps(audio[0]))
+    with wave.open(str(wav_path), "rb") as wav:
+        assert chunk.samples.shape == (wav.getnframes(), 1)
+        assert chunk.samples.tobytes() == wav.readframes(wav.getnframes())
+    assert (chunk.stream, chunk.rate, chunk.encoding) == ("say", 22050, "pcm_s16le")
+    # The first sample is heard with the frame of utterance time 0.
+    assert chunk.t == pytest.approx(start_time, abs=1e-6)
+    frames = [m for m in messages if m["type"] == "frame"]
+    assert frames[0]["t"] < chunk.t < frames[-1]["t"]
+    assert not any(m["type"] == "audio_stop" for m in messages)
+
+
+def test_say_local_audio_sends_no_audio_message():
+    proc = start("say", "map", "--ws", "127.0.0.1:0", "--wait-client", "20", "--quiet", "--audio", "local")
+    try:
+        match, _ = read_stderr_until(proc, r"frames on (ws://127\.0\.0\.1:\d+/)")
+        messages = asyncio.run(collect_messages(match.group(1)))
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err.decode()
+    assert any(m["type"] == "frame" for m in messages)
+    assert not any(m["type"] in ("audio", "audio_stop") for m in messages)
+
+
+def test_ctrl_c_is_a_barge_in_with_audio_stop():
+    import signal
+
+    text = "This is a long sentence that keeps going so that there is time to interrupt it politely."
+    proc = start("say", text, "--ws", "127.0.0.1:0", "--wait-client", "20", "--quiet")
+    try:
+        match, _ = read_stderr_until(proc, r"frames on (ws://127\.0\.0\.1:\d+/)")
+        # SIGINT as soon as the audio message arrives (the speech lasts ~5 s).
+        messages = asyncio.run(collect_messages(match.group(1), on_audio=lambda: proc.send_signal(signal.SIGINT)))
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err.decode()
+    kinds = [m["type"] for m in messages]
+    assert kinds.count("audio") == 1 and kinds.count("audio_stop") == 1
+    assert kinds.index("audio") < kinds.index("audio_stop")
+    assert messages[kinds.index("audio_stop")] == {"type": "audio_stop", "stream": "say"}
+    frames = [m for m in messages if m["type"] == "frame"]
+    audio = messages[kinds.index("audio")]
+    assert frames[-1]["t"] < audio["t"] + 3.0  # stopped well before the end of the speech
+    assert frames[-1]["weights"]["JawOpen"] < 0.05  # faded to rest before exiting
+    assert "interrupted" in err.decode()

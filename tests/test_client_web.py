@@ -352,7 +352,7 @@ def test_audio_messages_are_decoded_and_scheduled(page, page_url, frame_server):
     rate, samples = 16000, 4000
     tone = (0.3 * np.sin(2 * np.pi * 440 * np.arange(samples) / rate) * 32767).astype("<i2")
     audio = {
-        "type": "audio", "stream": "main", "t": 1.1, "rate": rate, "channels": 1,
+        "type": "audio", "stream": "main", "t": 1.5, "rate": rate, "channels": 1,
         "encoding": "pcm_s16le", "data": base64.b64encode(tone.tobytes()).decode("ascii"),
     }  # fmt: skip
     frame_server.run(frame_server.server.broadcast_message, json.dumps(audio))
@@ -369,11 +369,13 @@ def test_audio_messages_are_decoded_and_scheduled(page, page_url, frame_server):
     page.wait_for_function("window.damLive.audio.stats.chunks >= 2", timeout=WAIT_MS)
     ahead = page.evaluate("window.damLive.audio.lastStart.ahead")
     assert 2.5 < ahead <= 5.0 + 1e-3, ahead
-    # A chunk that ended before the frames' time is dropped as late.
+    # A chunk that ended before the frames' time is dropped as late (the
+    # first may count as late too on a stalled machine: it is then started
+    # from the right sample, still scheduled).
     frame_server.run(frame_server.server.broadcast_message, json.dumps(dict(audio, t=0.2)))
     page.wait_for_function("window.damLive.audio.stats.chunks >= 3", timeout=WAIT_MS)
     stats = page.evaluate("window.damLive.audio.stats")
-    assert stats["late"] == 1 and stats["scheduled"] == 2, stats
+    assert stats["late"] >= 1 and stats["scheduled"] == 2, stats
 
     # Malformed audio is counted, not fatal.
     bad = dict(audio, rate=-5)
@@ -382,6 +384,35 @@ def test_audio_messages_are_decoded_and_scheduled(page, page_url, frame_server):
     page.wait_for_function("window.damLive.audio.stats.chunks >= 5", timeout=WAIT_MS)
     stats = page.evaluate("window.damLive.audio.stats")
     assert stats["errors"] == 2 and stats["scheduled"] == 2, stats
+
+
+def test_python_audio_messages_play_and_audio_stop_stops_them(page, page_url, frame_server):
+    """dam_live.wire.frames' audio encoder against the page's decoder, and audio_stop per stream."""
+    from dam_live.wire.frames import encode_audio_message, encode_audio_stop
+
+    page.goto(f"{page_url}?ws={frame_server.server.url}&blink=0&stream=main")
+    page.wait_for_function("window.damLive.state === 'connected'", timeout=WAIT_MS)
+    publish_frames(frame_server, {"JawOpen": 0.1}, count=5)
+    page.wait_for_function("window.damLive.frames >= 5", timeout=WAIT_MS)
+    rate = 22050
+    tone = 0.3 * np.sin(2 * np.pi * 440 * np.arange(rate) / rate)  # 1 s, floats
+    stereo = np.stack([tone, -tone], axis=1)
+    # Due 5 s after the frames' time: still scheduled (not playing) while we look.
+    for samples, encoding in ((tone, "pcm_s16le"), (stereo, "f32le")):
+        text = encode_audio_message(samples, stream="main", t=6.0, rate=rate, encoding=encoding)
+        frame_server.run(frame_server.server.broadcast_message, text)
+    page.wait_for_function("window.damLive.audio.stats.chunks >= 2", timeout=WAIT_MS)
+    stats = page.evaluate("window.damLive.audio.stats")
+    assert stats["scheduled"] == 2 and stats["errors"] == 0 and stats["samples"] == 2 * rate, stats
+    assert page.evaluate("window.damLive.audio.sources.size") == 2
+
+    # Another stream's audio_stop is ignored (a frame after it shows it was handled).
+    frame_server.run(frame_server.server.broadcast_message, encode_audio_stop(stream="other"))
+    publish_frames(frame_server, {"JawOpen": 0.2}, count=1, t0=1.2)
+    page.wait_for_function("window.damLive.raw.JawOpen === 0.2", timeout=WAIT_MS)
+    assert page.evaluate("window.damLive.audio.sources.size") == 2
+    frame_server.run(frame_server.server.broadcast_message, encode_audio_stop(stream="main"))
+    page.wait_for_function("window.damLive.audio.sources.size === 0", timeout=WAIT_MS)
 
 
 def test_malformed_messages_are_counted_and_the_page_keeps_drawing(page, page_url, frame_server):

@@ -230,6 +230,150 @@ def test_ping_and_stats_replies(model):
     assert stats["counters"]["messages"] == 2 and stats["clock"]["ticks"] == 0
 
 
+class RecordingServer:
+    """Stands in for the FrameServer (unit tests of WebSocketOutput): records what it is given."""
+
+    def __init__(self, formats=("json",)):
+        self.formats = set(formats)
+        self.published: list[tuple] = []
+        self.messages: list[str] = []
+
+    def formats_in_use(self):
+        return self.formats
+
+    def publish(self, *, json_text=None, binary=None):
+        self.published.append((json_text, binary))
+
+    def set_channels_message(self, text):
+        self.messages.append(text)
+
+    def broadcast_message(self, text):
+        self.messages.append(text)
+        return 1
+
+    def stats(self):
+        return {}
+
+
+def test_ws_frames_of_many_streams_equal_per_stream_encoding(model):
+    """One frames message per tick, streams in order, each frame as encode_json_frame makes it,
+    across banks and rig mappings (the runner hands blocks over)."""
+    from dam_live.wire.frames import encode_json_frame
+
+    other = model.replace(rest_pose=np.full(model.n_channels, 0.05))
+    server = RecordingServer()
+    ws = WebSocketOutput(server=server)
+    collect = CollectingOutput()
+    specs = [
+        StreamSpec("a", model, outputs=[ws, collect]),
+        StreamSpec("b", other, outputs=[ws, collect], retarget="vrm1"),
+        StreamSpec("c", model, outputs=[ws, collect]),
+        StreamSpec("d", model, outputs=[WebSocketOutput(target="model", server=RecordingServer())]),
+    ]
+    runner = LiveRunner(specs, t0=0.0)
+    for name in "abc":
+        runner.handle_text(batch(stream=name), now=0.0)
+    run_ticks(runner, 0, 40)
+    assert len(server.published) == 40
+    last = json.loads(server.published[-1][0])
+    assert last["type"] == "frames" and last["seq"] == 39
+    assert [f["stream"] for f in last["frames"]] == ["a", "b", "c"]
+    sent = {f[0]: f for f in list(collect.frames)[-3:]}
+    for frame in last["frames"]:
+        stream, t, seq, values = sent[frame["stream"]]
+        expected = encode_json_frame(collect.names[stream], values, stream=stream, t=t, seq=seq)
+        assert frame == json.loads(expected)
+    assert collect.names["b"] != collect.names["a"]  # vrm1 names for b, ARKit for a and c
+    assert max(f["weights"]["JawOpen"] for f in json.loads(server.published[20][0])["frames"][::2]) > 0.2
+    single = specs[3].outputs[0].server
+    assert json.loads(single.published[-1][0])["type"] == "frame"
+
+
+def test_ws_output_sends_only_the_streams_it_got(model):
+    server = RecordingServer()
+    ws = WebSocketOutput(server=server)
+    for name in ("a", "b", "c"):
+        ws.bind(name, ["JawOpen", "MouthClose"])
+    ws.send("c", 0.5, 7, np.array([0.25, 0.0]))
+    ws.send("a", 0.5, 7, np.array([0.5, 1.0]))
+    ws.flush()
+    message = json.loads(server.published[-1][0])
+    assert [f["stream"] for f in message["frames"]] == ["a", "c"]
+    assert message["frames"][1]["weights"] == {"JawOpen": 0.25, "MouthClose": 0.0}
+    ws.flush()  # nothing new: nothing published
+    assert len(server.published) == 1
+
+
+def test_ws_binary_frame_for_one_stream(model):
+    from dam_live.wire.frames import decode_binary_frame
+
+    server = RecordingServer(formats=("json", "binary"))
+    runner = LiveRunner([StreamSpec("main", model, outputs=[WebSocketOutput(server=server)])], t0=0.0)
+    run_ticks(runner, 0, 3)
+    text, binary = server.published[-1]
+    frame = decode_binary_frame(binary)
+    assert frame.seq == 2 and frame.t == pytest.approx(2 / FPS - 0.1)
+    assert json.loads(text)["weights"]["JawOpen"] == pytest.approx(frame.values[ARKIT_NAMES.index("JawOpen")], abs=1e-4)
+
+
+def test_audio_stop_follows_an_interrupt_when_the_frames_reach_it(model):
+    from dam_live.wire.frames import decode_audio_message
+
+    server = RecordingServer()
+    ws = WebSocketOutput(server=server)
+    runner = LiveRunner([StreamSpec("main", model, outputs=[ws])], t0=0.0, lookahead=0.1)
+    runner.handle_text('{"type":"utterance","start":0.2}', now=0.0)
+    runner.handle_text(batch(), now=0.0)
+    assert ws.send_audio("main", np.zeros(30_000, dtype=np.int16), t=0.2, rate=22050) == 1
+    chunk = decode_audio_message(server.messages[-1])
+    assert chunk.t == 0.2 and chunk.samples.shape == (30_000, 1)
+    run_ticks(runner, 0, 30)
+    # An interrupt at utterance time 0.3 (frame time 0.5): audio_stop once the frames get there.
+    runner.handle_text('{"type":"interrupt","t":0.3}', now=0.5)
+    stops = []
+    for k in range(30, 50):
+        runner.emit(runner.step(k / FPS))
+        if server.messages[-1] == '{"type":"audio_stop","stream":"main"}' and not stops:
+            stops.append(json.loads(server.published[-1][0])["t"])
+    assert stops and stops[0] == pytest.approx(0.5, abs=1 / FPS + 1e-9) and stops[0] >= 0.5 - 1e-9
+    assert server.messages.count('{"type":"audio_stop","stream":"main"}') == 1
+    assert ws.stats()["audio_stops"] == 1 and ws.stats()["audio_messages"] == 1
+
+
+def test_a_new_utterance_stops_earlier_audio_before_its_own(model):
+    server = RecordingServer()
+    ws = WebSocketOutput(server=server)
+    runner = LiveRunner([StreamSpec("main", model, outputs=[ws])], t0=0.0)
+    runner.handle_text('{"type":"utterance","start":1.0}', now=0.0)
+    runner.handle_text(batch(), now=0.0)
+    ws.send_audio("main", np.zeros(100, dtype=np.int16), t=1.0, rate=8000)
+    # Barge-in: a new utterance over the pending one, with its own audio right away.
+    runner.handle_text('{"type":"utterance","start":0.5}', now=0.2)
+    ws.send_audio("main", np.zeros(100, dtype=np.int16), t=0.5, rate=8000)
+    kinds = [json.loads(m)["type"] for m in server.messages]
+    assert kinds == ["channels", "audio", "audio_stop", "audio"]
+    run_ticks(runner, 0, 60)
+    assert [json.loads(m)["type"] for m in server.messages].count("audio_stop") == 1
+
+
+def test_outputs_with_an_interrupt_hook_hear_of_every_barge_in(model):
+    class Hook(CollectingOutput):
+        def __init__(self):
+            super().__init__()
+            self.calls = []
+
+        def interrupt(self, stream, t):
+            self.calls.append((stream, t))
+
+    hook = Hook()
+    runner = LiveRunner([StreamSpec("main", model, outputs=[hook])], t0=0.0, lookahead=0.1)
+    runner.handle_text('{"type":"interrupt"}', now=1.0)
+    runner.handle_text('{"type":"utterance","start":2.0}', now=1.0)
+    runner.handle_text(batch(), now=1.0)
+    runner.handle_text('{"type":"utterance","start":2.1}', now=1.1)  # over the pending word
+    assert hook.calls == [("main", pytest.approx(0.9)), ("main", 2.1)]
+
+
 # -- real peers on loopback --------------------------------------------------------------------------
 class UdpReceiver:
     """A raw UDP socket on loopback collecting datagrams in a thread."""

@@ -12,11 +12,18 @@ import pytest
 from dam_live.live.config import config_from_dict
 from dam_live.live.runner import CollectingOutput, LiveRunner, StreamSpec, WebSocketOutput
 from dam_live.model import load_default_model
-from dam_live.wire.frames import decode_channels_message, decode_json_frame, encode_json_frame
+from dam_live.wire.frames import (
+    decode_audio_message,
+    decode_channels_message,
+    decode_json_frame,
+    encode_audio_message,
+    encode_audio_stop,
+    encode_json_frame,
+)
 from dam_live.wire.messages import ERROR_CODES, MESSAGE_TYPES, parse_message
 
 DOC = Path(__file__).resolve().parents[1] / "clients" / "PROTOCOL.md"
-OUTBOUND = {"frame", "frames", "channels", "welcome", "ack", "error"}
+OUTBOUND = {"frame", "frames", "channels", "welcome", "ack", "error", "audio", "audio_stop"}
 
 
 def json_blocks() -> list[dict]:
@@ -99,22 +106,59 @@ def test_frame_examples_match_the_frame_codec():
         decode_json_frame(json.dumps(frame))
 
 
+class Server:
+    """Stands in for the FrameServer: records what the WebSocket output publishes."""
+
+    def __init__(self):
+        self.published: list = []
+        self.messages: list = []
+
+    def formats_in_use(self):
+        return {"json"}
+
+    def publish(self, *, json_text=None, binary=None):
+        self.published.append(json_text)
+
+    def set_channels_message(self, text):
+        pass
+
+    def broadcast_message(self, text):
+        self.messages.append(text)
+        return 1
+
+    def stats(self):
+        return {}
+
+
+def test_audio_examples_match_the_audio_codec():
+    audio = [b for b in REPLIES if b["type"] == "audio"]
+    assert {b["encoding"] for b in audio} == {"pcm_s16le", "f32le"}
+    for example in audio:
+        chunk = decode_audio_message(json.dumps(example))
+        assert chunk.samples.shape[1] == example["channels"] and chunk.samples.shape[0] > 0
+        again = encode_audio_message(chunk.samples, stream=chunk.stream, t=chunk.t, rate=chunk.rate,
+                                     encoding=chunk.encoding)
+        assert json.loads(again) == example
+    (stop,) = [b for b in REPLIES if b["type"] == "audio_stop"]
+    assert json.loads(encode_audio_stop(stream=stop["stream"])) == stop
+
+
+def test_the_runner_sends_the_documented_audio_messages():
+    (stop,) = [b for b in REPLIES if b["type"] == "audio_stop"]
+    server = Server()
+    ws = WebSocketOutput(server=server)
+    runner = LiveRunner([StreamSpec("main", load_default_model(), outputs=[ws])], t0=0.0)
+    runner.handle_text('{"type":"utterance","start":1.0}', now=0.5)
+    ws.send_audio("main", np.zeros(4410, dtype=np.int16), t=1.0, rate=22050)
+    (audio,) = [json.loads(m) for m in server.messages]
+    example = next(b for b in REPLIES if b["type"] == "audio")
+    assert set(audio) == set(example) and audio["t"] == 1.0
+    runner.handle_text('{"type":"interrupt","stream":"main"}', now=1.2)
+    runner.emit(runner.step(1.25))
+    assert json.loads(server.messages[-1]) == stop
+
+
 def test_the_runner_produces_the_documented_frames_message():
-    class Server:
-        published: list = []
-
-        def formats_in_use(self):
-            return {"json"}
-
-        def publish(self, *, json_text=None, binary=None):
-            self.published.append(json_text)
-
-        def set_channels_message(self, text):
-            pass
-
-        def stats(self):
-            return {}
-
     model = load_default_model()
     (multi,) = [b for b in REPLIES if b["type"] == "frames"]
     server = Server()

@@ -247,12 +247,26 @@ def test_error_codes_from_any_exception():
     assert error_code(protocol_error("rate_limited", "slow down")) == "rate_limited"
     assert error_code(protocol_error("no_such_code", "?")) == "bad_field"
     assert error_code(ProtocolError("plain")) == "bad_field"
+    assert error_code(ProtocolError("not JSON", code="bad_json")) == "bad_json"
+    assert error_code(ProtocolError("odd", code="not_a_code")) == "bad_field"
     assert error_code(PhonemeError("x")) == "unknown_phoneme"
     assert error_code(EventError("x")) == "bad_time"
     assert error_code(DamLiveError("x")) == "internal"
     assert error_code(ZeroDivisionError()) == "internal"
     reply = json.loads(error_reply(ZeroDivisionError("secret detail"), id=1))
     assert reply["code"] == "internal" and "secret detail" not in reply["message"] and reply["id"] == 1
+
+
+def test_protocol_error_code_keyword():
+    import pickle
+
+    error = ProtocolError("bad", code="bad_json")
+    assert (error.code, str(error)) == ("bad_json", "bad")
+    assert ProtocolError("plain").code is None
+    assert protocol_error("rate_limited", "slow").code == "rate_limited"
+    assert protocol_error("no_such_code", "?").code == "bad_field"
+    again = pickle.loads(pickle.dumps(error))
+    assert (type(again), again.code, again.args) == (ProtocolError, "bad_json", ("bad",))
 
 
 def test_message_id_of_rejected_messages():

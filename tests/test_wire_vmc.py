@@ -167,3 +167,57 @@ def test_ok_and_time_messages_match_python_osc():
     t = OscMessageBuilder("/VMC/Ext/T")
     t.add_arg(12.5)
     assert encode_time(12.5) == t.build().dgram
+
+
+def reference_frame(names, values, *, bundled=True, max_datagram=DEFAULT_MAX_DATAGRAM):
+    """The datagrams as the first implementation built them (message by message), the oracle."""
+    from dam_live.wire.osc import BUNDLE_HEADER_SIZE, bundle_element, encode_bundle
+
+    messages = [encode_blend_value(n, float(np.float32(v))) for n, v in zip(names, values)]
+    if not bundled:
+        return messages + [APPLY_MESSAGE]
+    out, current, used = [], [], BUNDLE_HEADER_SIZE
+    for message in messages:
+        if used + len(bundle_element(message)) > max_datagram:
+            out.append(current)
+            current, used = [], BUNDLE_HEADER_SIZE
+        current.append(message)
+        used += len(bundle_element(message))
+    if used + len(bundle_element(APPLY_MESSAGE)) > max_datagram:
+        out.append(current)
+        current = []
+    out.append(current + [APPLY_MESSAGE])
+    return [encode_bundle(contents) for contents in out]
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    values=st.lists(
+        st.one_of(st.floats(-2, 2), st.floats(-3.4e38, 3.4e38), st.sampled_from([0.0, -0.0, 1e-45, 3.4028234e38])),
+        min_size=0, max_size=70,
+    ),
+    bundled=st.booleans(),
+    max_datagram=st.sampled_from([200, 600, DEFAULT_MAX_DATAGRAM, 9000]),
+)
+def test_template_encoder_is_byte_identical_to_packing_each_message(values, bundled, max_datagram):
+    names = [ARKIT_NAMES[i % 52] + ("x" * (i // 52)) for i in range(len(values))]
+    got = VmcBlendEncoder(names, bundled=bundled, max_datagram=max_datagram).encode(np.array(values))
+    assert got == reference_frame(names, values, bundled=bundled, max_datagram=max_datagram)
+
+
+def test_datagrams_are_copies_that_later_frames_do_not_change(rng):
+    encoder = VmcBlendEncoder(ARKIT_NAMES)
+    first_values, second_values = rng.random(52), rng.random(52)
+    first = encoder.encode(first_values)
+    encoder.encode(second_values)
+    assert first == reference_frame(ARKIT_NAMES, first_values)
+    assert all(isinstance(d, bytes) for d in first)
+
+
+def test_values_at_the_float32_limit_and_lists():
+    encoder = VmcBlendEncoder(["A", "B"])
+    top = float(np.finfo(np.float32).max)
+    assert encoder.encode([top, -top]) == reference_frame(["A", "B"], [top, -top])  # the exact path
+    assert encoder.encode([0.25, 1]) == reference_frame(["A", "B"], [0.25, 1.0])
+    with pytest.raises(ProtocolError):
+        encoder.encode(np.zeros((1, 2)))

@@ -364,6 +364,11 @@ export class DamLiveClient extends EventTarget {
         this.counters.audio++;
         this.dispatchEvent(new CustomEvent("audio", { detail: message }));
         break;
+      case "audio_stop":
+        // Another stream's barge-in must not silence this one.
+        if (this.stream !== null && message.stream !== undefined && message.stream !== this.stream) break;
+        this.dispatchEvent(new CustomEvent("message", { detail: message }));
+        break;
       case "error":
         this.lastError = `${message.code}: ${message.message}`;
         this.counters.errors++;

@@ -10,15 +10,26 @@ __all__ = ["register", "run"]
 _DESCRIPTION = """\
 Speak TEXT with the offline espeak-ng voice and drive every output named,
 in real time, from its phoneme timing. With no output named, frames are
-shown on stdout. Works without a sound device (--no-audio, or when none is
-found); --wav saves the speech.
+shown on stdout. --wav saves the speech.
+
+Where the audio goes (--audio): "local" plays it on this machine's sound
+device (when there is one); "ws" sends it to the WebSocket clients as
+"audio" messages timed to the frames (the browser client plays them in
+step with the face); "both"; "none". The default, "auto", is "ws" with --ws
+and "local" without. Ctrl-C (or an interrupt message from a client) is a
+barge-in: the mouth fades to rest, clients get "audio_stop", and say exits
+(a second Ctrl-C exits at once).
 
 examples:
   dam-live say "Hello there"
   dam-live say "Hello there" --vmc 127.0.0.1:39540
   dam-live say "Hello there" --ws 127.0.0.1:8765 --wait-client 10
+  dam-live say "Hello there" --ws 127.0.0.1:8765 --audio local
   dam-live say "Hello there" --no-audio --wav hello.wav
 """
+
+#: --audio choices.
+AUDIO_CHOICES = ("auto", "local", "ws", "both", "none")
 
 _SHOWN = ("JawOpen", "MouthClose", "MouthFunnel", "MouthPucker")
 
@@ -43,7 +54,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="with --ws, wait up to S seconds for a client before speaking",
     )
     parser.add_argument("--fps", type=float, default=60.0, help="frames per second (default: 60)")
-    parser.add_argument("--no-audio", action="store_true", help="do not play the audio")
+    parser.add_argument(
+        "--audio", choices=AUDIO_CHOICES, default="auto",
+        help='where the speech is heard: "local" sound device, "ws" clients, "both" or "none" '
+             '(default "auto": ws with --ws, else local)',
+    )
+    parser.add_argument("--no-audio", action="store_true", help="no audio anywhere (same as --audio none)")
     parser.add_argument("--voice", default="en-us", help='espeak-ng voice (default: "en-us")')
     parser.add_argument("--rate", type=int, metavar="WPM", help="speaking rate, words per minute (80-450)")
     parser.add_argument("--model", metavar="FILE", help="model file (default: the embedded model)")
@@ -101,6 +117,48 @@ class _PrintOutput:
         pass
 
 
+class _BargeIn:
+    """Told of every barge-in on the stream (the runner calls ``interrupt``
+    on outputs that have it): Ctrl-C, or an interrupt message from a client."""
+
+    kind = "say"
+    target = None
+
+    def __init__(self, on_interrupt) -> None:
+        self.on_interrupt = on_interrupt
+        self.count = 0
+
+    def bind(self, stream, names) -> None:
+        pass
+
+    def send(self, stream, t, seq, values) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+    def interrupt(self, stream, t) -> None:
+        self.count += 1
+        self.on_interrupt()
+
+    def stats(self) -> dict:
+        return {"interrupts": self.count}
+
+    def close(self) -> None:
+        pass
+
+
+def audio_destinations(choice: str, *, ws: bool) -> tuple[bool, bool]:
+    """(play locally, send to WebSocket clients) for an --audio choice."""
+    if choice == "auto":
+        choice = "ws" if ws else "local"
+    if choice == "ws" and not ws:
+        from ..errors import ConfigError
+
+        raise ConfigError("--audio ws needs --ws HOST:PORT")
+    return choice in ("local", "both"), choice in ("ws", "both") and ws
+
+
 def run(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -111,6 +169,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--fps must be positive, got {args.fps!r}")
     if not args.lookahead >= 0:
         raise ConfigError(f"--lookahead must be >= 0, got {args.lookahead!r}")
+    local_audio, ws_audio = audio_destinations("none" if args.no_audio else args.audio, ws=bool(args.ws))
     speech = speak(args.text, voice=args.voice, rate=args.rate)  # before the heavy imports: errors come fast
 
     from .. import kernels
@@ -131,35 +190,64 @@ def run(args: argparse.Namespace) -> int:
         outputs.append(WebSocketOutput())
     if not outputs and not args.quiet:
         outputs.append(_PrintOutput(speech.events))
+    if local_audio and not audio_output_available():
+        local_audio = False
+        print("dam-live say: no audio output available; continuing silently (--audio none hides this)",
+              file=sys.stderr, flush=True)
+    barge_in = _BargeIn(lambda: None)  # its handler is set once the server runs
+    outputs.append(barge_in)
     spec = StreamSpec("say", model, retarget=args.retarget, outputs=outputs)
-    audio = False
-    if not args.no_audio:
-        audio = audio_output_available()
-        if not audio:
-            print("dam-live say: no audio output available; continuing silently (--no-audio hides this)",
-                  file=sys.stderr, flush=True)
     kernels.warm_up()
-    return asyncio.run(_say(args, speech, spec, ws_address, audio))
+    return asyncio.run(_say(args, speech, spec, ws_address, local_audio=local_audio, ws_audio=ws_audio,
+                            barge_in=barge_in))
 
 
-async def _say(args: argparse.Namespace, speech, spec, ws_address, audio: bool) -> int:
+async def _say(args: argparse.Namespace, speech, spec, ws_address, *, local_audio: bool, ws_audio: bool,
+               barge_in: _BargeIn) -> int:
     import asyncio
     import signal
 
     from ..live.clock import MonotonicClock
     from ..live.config import make_frame_server
-    from ..live.espeak import play_pcm
-    from ..live.runner import LiveRunner, LiveServer
-    from ..wire.messages import PhonemesMessage, UtteranceMessage
+    from ..live.espeak import play_pcm, stop_playback
+    from ..live.runner import LiveRunner, LiveServer, WebSocketOutput
+    from ..wire.messages import InterruptMessage, PhonemesMessage, UtteranceMessage
 
     clock = MonotonicClock()
     ws = make_frame_server(*ws_address, token=args.token, clock=clock) if ws_address else None
     runner = LiveRunner([spec], t0=clock.now(), fps=args.fps, lookahead=args.lookahead)
     server = LiveServer(runner, clock=clock, ws=ws)
     loop = asyncio.get_running_loop()
+    pending: list = []
+    state = {"interrupted": False, "signal": False, "playing": None}
+
+    def on_interrupt() -> None:
+        # A barge-in: no more phonemes, no more sound; exit once the mouth
+        # has faded to rest and clients have had their audio_stop.
+        if state["interrupted"]:
+            return
+        state["interrupted"] = True
+        pending.clear()
+        if state["playing"] is not None:
+            state["playing"].cancel()
+        if local_audio:
+            stop_playback()
+        loop.call_later(runner.lookahead + 0.25, server.stop)
+
+    barge_in.on_interrupt = on_interrupt
+
+    def on_signal() -> None:
+        if state["interrupted"]:
+            server.stop()  # a second Ctrl-C: at once
+            return
+        print("dam-live say: interrupted", file=sys.stderr, flush=True)
+        state["signal"] = True
+        runner.handle_message(InterruptMessage(None, None), now=clock.now(), client="say")
+        on_interrupt()  # also when the interrupt could not reach the runner
+
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
-            loop.add_signal_handler(sig, server.stop)
+            loop.add_signal_handler(sig, on_signal)
         except (NotImplementedError, RuntimeError):
             pass
     await server.start()
@@ -168,18 +256,23 @@ async def _say(args: argparse.Namespace, speech, spec, ws_address, audio: bool) 
             print(f"dam-live say: frames on {ws.url}", file=sys.stderr, flush=True)
             waited = 0.0
             while args.wait_client > 0 and not ws.formats_in_use() and waited < args.wait_client:
+                if state["interrupted"]:
+                    break
                 await asyncio.sleep(0.05)
                 waited += 0.05
-            if args.wait_client > 0 and not ws.formats_in_use():
+            if args.wait_client > 0 and not ws.formats_in_use() and not state["interrupted"]:
                 print("dam-live say: no client connected; speaking anyway", file=sys.stderr, flush=True)
+        if state["interrupted"]:
+            return 130 if state["signal"] else 0
         # Utterance time 0 is 50 ms from now on the stream clock; its frame
         # leaves lookahead later, which is when the audio must start.
         start = runner.stream_time(clock.now()) + 0.05
         runner.handle_message(UtteranceMessage(None, start), now=clock.now(), client="say")
+        print(f"dam-live say: utterance starts at stream time {start:.6f} s", file=sys.stderr, flush=True)
         for output in spec.outputs:
             if isinstance(output, _PrintOutput):
                 output.start = start
-        pending = list(speech.events)
+        pending.extend(speech.events)
         horizon = 1.0  # seconds of phonemes sent ahead: streamed, not dumped at once
 
         def feed() -> None:
@@ -193,9 +286,14 @@ async def _say(args: argparse.Namespace, speech, spec, ws_address, audio: bool) 
                     print(f"dam-live say: {reply}", file=sys.stderr)
 
         feed()
-        if audio:
+        if ws_audio:
+            # Heard when the frame of utterance time 0 (frame time = start) shows.
+            for output in spec.outputs:
+                if isinstance(output, WebSocketOutput):
+                    output.send_audio(spec.name, speech.pcm, t=start, rate=speech.sample_rate)
+        if local_audio:
             delay = max(0.0, start + runner.lookahead - runner.stream_time(clock.now()))
-            loop.call_later(delay, lambda: play_pcm(speech.pcm, speech.sample_rate) and None)
+            state["playing"] = loop.call_later(delay, lambda: play_pcm(speech.pcm, speech.sample_rate) and None)
         end = start + speech.duration + runner.lookahead + 0.3
         server.on_tick = lambda result: feed()
         await server.run(until=lambda: runner.stream_time(clock.now()) >= end)
@@ -204,7 +302,8 @@ async def _say(args: argparse.Namespace, speech, spec, ws_address, audio: bool) 
     stats = runner.stats()
     print(
         f"dam-live say: {speech.duration:.2f} s of speech, {len(speech.events)} phonemes, "
-        f"{stats['clock']['ticks']} frames ({stats['clock']['skipped']} skipped)",
+        f"{stats['clock']['ticks']} frames ({stats['clock']['skipped']} skipped)"
+        + (", interrupted" if state["interrupted"] else ""),
         file=sys.stderr, flush=True,
     )
-    return 0
+    return 130 if state["signal"] else 0

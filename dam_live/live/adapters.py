@@ -45,7 +45,7 @@ import numpy as np
 
 from ..errors import PhonemeError
 from ..events import PhonemeEvent
-from ..phonemes import SILENCE, VOWELS, canonical, ipa_to_phonemes, viseme_to_phoneme
+from ..phonemes import SILENCE, VOWELS, ipa_to_phonemes, viseme_to_phoneme
 from ..wire.messages import protocol_error
 
 __all__ = [
@@ -366,16 +366,11 @@ def _group_words(
 
 def word_phonemes(word: str) -> list[str]:
     """Canonical phonemes of an English word (CMU dictionary; digits are
-    read one by one; unknown words are spelled letter by letter)."""
-    from ..synth import _DIGITS, _pronunciations, _spell  # the text front end's dictionary
+    read one by one; unknown words are spelled letter by letter): the text
+    front end's :func:`dam_live.synth.pronounce_word`."""
+    from ..synth import pronounce_word  # imported here: it loads the CMU dictionary
 
-    dictionary = _pronunciations()
-    phones: list[str] = []
-    for token in re.findall(r"[A-Za-z][A-Za-z']*|\d", word):
-        key = _DIGITS[int(token)] if token.isdigit() else token.lower()
-        entry = dictionary.get(key) or dictionary.get(key.strip("'"))
-        phones.extend(entry[0] if entry else _spell(key, dictionary))
-    return [canonical(p) for p in phones]
+    return pronounce_word(word)
 
 
 def words_to_events(words: Iterable[WordTiming], *, model: Any = None) -> list[PhonemeEvent]:

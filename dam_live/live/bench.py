@@ -24,16 +24,32 @@ jitter
 streams
     How many 60 fps streams one process sustains with VMC and WebSocket
     output, every stream speaking continuously: the stream count doubles
-    (then bisects) until ticks are late: the 95th percentile of a tick's work
-    (evaluate, retarget, encode, send) exceeds the frame period, or more than
-    5 % of ticks are handled over half a frame late or skipped. A failed trial
-    is repeated once. ``per_stream_ms`` is the slope of median tick work over
-    the stream count (least squares over the trials), and
-    ``estimated_streams_at_half_cpu`` the count whose median work is half a
-    period: an estimate that the machine's noise does not move much.
+    (then bisects) until a trial is not sustained. Sustained means one
+    core's worth of work: the 95th percentile of a tick's CPU time
+    (evaluate, retarget, encode, send, and feeding each stream its
+    phonemes) fits in the frame period, and the server's thread (ticks,
+    WebSocket writes, the event loop) is busy under 90 % of the wall time.
+    CPU time, because on a shared machine wall times mostly measure the
+    other processes. A failed trial is repeated once. Each trial also says
+    whether this run stayed ``on_schedule`` (wall-clock tick work p95 under
+    a period, at most 5 % of ticks handled over half a frame late and 2 %
+    skipped), reported as ``max_on_schedule_streams``.
+    ``per_stream_ms`` is the slope of median tick CPU work over the stream count
+    (least squares over the trials), and ``estimated_streams_at_half_cpu``
+    the count whose median work is half a period: an estimate that the
+    machine's noise does not move much. The peers of this part (a UDP sink
+    for the VMC datagrams and a WebSocket client) run in a child process: in
+    the server's process every loopback datagram would wake a receiving
+    thread and hand it the GIL.
 
-The clients share the process with the server (Python threads), so the
-figures are pessimistic for a server running alone.
+``summary`` repeats the headline figures: latency added beyond the
+lookahead (p50, p99), frame-interval jitter p99 at the WebSocket and VMC
+clients and server tick lateness p99 (milliseconds), and the streams
+sustained.
+
+The latency and jitter clients share the process with the server (Python
+threads; the onsets come from the server's own clock), so those figures
+are pessimistic for a server running alone.
 """
 
 from __future__ import annotations
@@ -54,6 +70,11 @@ __all__ = ["run_live_benchmarks", "main"]
 #: frame period and at most this fraction of ticks is late (over half a period)
 #: or skipped. The fraction is loose because a shared machine stalls processes.
 _LATE_FRACTION = 0.05
+#: ... at most this fraction skipped ...
+_SKIP_FRACTION = 0.02
+#: A trial sustains its count when the server's thread is busy at most this
+#: fraction of the time (and a tick's CPU work p95 fits in a frame).
+_MAX_UTILISATION = 0.9
 
 _TEXT = (
     "The quick brown fox jumps over the lazy dog while five boxing wizards jump quickly, "
@@ -290,16 +311,120 @@ def _interval_stats(intervals: np.ndarray, period: float) -> dict[str, float]:
     }
 
 
-def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: float) -> dict:
+def _peer_main() -> None:
+    """Child process of the streams trials: a UDP sink and, per trial, a WebSocket client.
+
+    JSON lines: it writes ``{"udp_port"}`` once; then for each job line
+    ``{"ws_port", "seconds"}`` on stdin it connects, reads for 0.3 s, writes
+    ``{"event": "measuring"}``, counts messages and datagrams for *seconds*
+    and writes ``{"event": "done", "received", "datagrams"}``. End of input
+    ends it.
+    """
+    import sys
+
+    def send(message: dict) -> None:
+        sys.stdout.write(json.dumps(message) + "\n")
+        sys.stdout.flush()
+
+    sink = _UdpCounter()
+    send({"udp_port": sink.port})
+    try:
+        for line in sys.stdin:
+            job = json.loads(line)
+            try:
+                received, datagrams = asyncio.run(_peer_client(job, send, sink))
+                send({"event": "done", "received": received, "datagrams": datagrams})
+            except Exception as error:  # reported to the parent
+                send({"event": "error", "error": f"{type(error).__name__}: {error}"})
+    finally:
+        sink.close()
+
+
+async def _peer_client(job: dict, send: Callable[[dict], None], sink: "_UdpCounter") -> tuple[int, int]:
     from websockets.asyncio.client import connect
 
+    received = 0
+    async with connect(f"ws://127.0.0.1:{job['ws_port']}/", max_size=None) as ws:
+        await ws.recv()  # welcome
+        settle = time.perf_counter() + 0.3
+        while time.perf_counter() < settle:
+            await ws.recv(decode=False)
+        datagrams_before = sink.datagrams
+        send({"event": "measuring"})
+        end = time.perf_counter() + job["seconds"]
+        while time.perf_counter() < end:
+            await ws.recv(decode=False)  # bytes: no UTF-8 decoding cost in the client
+            received += 1
+    return received, sink.datagrams - datagrams_before
+
+
+class _Peers:
+    """The child process running :func:`_peer_main` (a plain subprocess:
+    multiprocessing's spawn would re-run ``python -m dam_live``)."""
+
+    def __init__(self) -> None:
+        import os
+        import subprocess
+        import sys
+        from pathlib import Path
+
+        root = str(Path(__file__).resolve().parents[2])  # the folder holding dam_live
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
+        self.process = subprocess.Popen(
+            [sys.executable, "-c", "from dam_live.live.bench import _peer_main; _peer_main()"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
+        )  # fmt: skip
+        self._lines: list[str] = []
+        self._arrived = threading.Condition()
+        threading.Thread(target=self._read, daemon=True, name="dam-live-bench-peers").start()
+        self.udp_port = int(self._receive(60)["udp_port"])
+
+    def _read(self) -> None:
+        for line in self.process.stdout:
+            with self._arrived:
+                self._lines.append(line)
+                self._arrived.notify_all()
+        with self._arrived:
+            self._lines.append("")  # end of output
+            self._arrived.notify_all()
+
+    def _receive(self, timeout: float) -> dict:
+        with self._arrived:
+            if not self._arrived.wait_for(lambda: self._lines, timeout):
+                raise RuntimeError("the benchmark's peer process did not answer")
+            line = self._lines.pop(0)
+        if not line:
+            raise RuntimeError(f"the benchmark's peer process ended (exit code {self.process.poll()})")
+        message = json.loads(line)
+        if message.get("event") == "error":
+            raise RuntimeError(f"benchmark peer failed: {message['error']}")
+        return message
+
+    def measure(self, ws_port: int, seconds: float, on_start: Callable[[], None]) -> tuple[int, int]:
+        """Connect to *ws_port*, call *on_start* when counting starts; (messages, datagrams)."""
+        self.process.stdin.write(json.dumps({"ws_port": ws_port, "seconds": seconds}) + "\n")
+        self.process.stdin.flush()
+        self._receive(30)  # measuring
+        on_start()
+        done = self._receive(seconds + 30)
+        return int(done["received"]), int(done["datagrams"])
+
+    def close(self) -> None:
+        try:
+            self.process.stdin.close()
+            self.process.wait(5)
+        except Exception:
+            self.process.kill()
+            self.process.wait(2)
+
+
+def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: float, peers: _Peers) -> dict:
     from ..model import load_default_model
     from ..synth import text_to_events
     from ..wire.messages import PhonemesMessage, UtteranceMessage
     from .runner import LiveRunner, StreamSpec, VmcOutput, WebSocketOutput
 
     model = load_default_model()
-    sink = _UdpCounter()
     events = text_to_events(_TEXT, model, start=0.0)
     span = events[-1].end + 0.1
     state: dict[str, Any] = {"loops": [0] * n_streams}
@@ -308,7 +433,7 @@ def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: flo
     def make_runner(t0: float):
         ws_out = WebSocketOutput()
         specs = [
-            StreamSpec(f"s{i}", model, outputs=[VmcOutput(port=sink.port), ws_out]) for i in range(n_streams)
+            StreamSpec(f"s{i}", model, outputs=[VmcOutput(port=peers.udp_port), ws_out]) for i in range(n_streams)
         ]
         return LiveRunner(specs, t0=t0, fps=fps, lookahead=lookahead, event_burst=1e6, events_per_second=1e6)
 
@@ -328,33 +453,32 @@ def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: flo
                 state["loops"][i] += 1
 
     server = _ServerThread(make_runner, on_tick=on_tick)
+    cpu_ticks: list[float] = []
     with server:
-        async def client() -> int:
-            received = 0
-            async with connect(f"ws://127.0.0.1:{server.port}/", max_size=None) as ws:
-                end = time.perf_counter() + seconds
-                await ws.recv()  # welcome
-                settle = time.perf_counter() + 0.3
-                while time.perf_counter() < settle:
-                    await ws.recv()
-                before = server.runner.clock.stats()
-                server.server.tick_seconds.clear()
-                while time.perf_counter() < end:
-                    await ws.recv(decode=False)  # bytes: no UTF-8 decoding cost in the client
-                    received += 1
-                after = server.runner.clock.stats()
-                tick_times.extend(list(server.server.tick_seconds))
-                state["clock"] = {k: after[k] - before[k] for k in ("ticks", "skipped", "late")}
-            return received
+        cpu_clock = _thread_cpu_clock(server.thread)
 
-        received = asyncio.run(client())
+        def begin() -> None:
+            state["before"] = server.runner.clock.stats()
+            state["cpu"] = (_read_cpu(cpu_clock), time.perf_counter())
+            server.server.tick_seconds.clear()
+            server.server.tick_cpu_seconds.clear()
+
+        received, datagrams = peers.measure(server.port, seconds, begin)
+        after = server.runner.clock.stats()
+        cpu_end, wall_end = _read_cpu(cpu_clock), time.perf_counter()
+        tick_times.extend(list(server.server.tick_seconds))
+        cpu_ticks.extend(list(server.server.tick_cpu_seconds))
+        state["clock"] = {k: after[k] - state["before"][k] for k in ("ticks", "skipped", "late")}
         runner = server.runner
-    sink.close()
     clock = state["clock"]
     total = max(clock["ticks"] + clock["skipped"], 1)
     late_fraction = (clock["late"] + clock["skipped"]) / total
-    work = _percentiles(tick_times)
     period_ms = 1e3 / fps
+    work_p95 = float(np.percentile(np.asarray(tick_times) * 1e3, 95)) if tick_times else math.nan
+    cpu_p95 = float(np.percentile(np.asarray(cpu_ticks) * 1e3, 95)) if cpu_ticks else math.nan
+    cpu_start, wall_start = state["cpu"]
+    # CPU time of the server's thread (ticks, WebSocket writes, asyncio) per wall second.
+    utilisation = (cpu_end - cpu_start) / (wall_end - wall_start) if cpu_clock is not None else math.nan
     return {
         "streams": n_streams,
         "ticks": clock["ticks"],
@@ -362,18 +486,34 @@ def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: flo
         "late": clock["late"],
         "late_fraction": late_fraction,
         "ws_messages_received": received,
-        "vmc_datagrams_received": sink.datagrams,
-        "work_ms": work,
-        "work_p95_ms": float(np.percentile(np.asarray(tick_times) * 1e3, 95)) if tick_times else math.nan,
+        "vmc_datagrams_received": datagrams,
+        "work_ms": _percentiles(tick_times),
+        "work_p95_ms": work_p95,
+        "cpu_ms": _percentiles(cpu_ticks),
+        "cpu_p95_ms": cpu_p95,
+        "server_thread_cpu_utilisation": utilisation,
         "events": runner.counters.get("events", 0),
-        # The tick's work fits in its frame, and the schedule held.
-        "sustained": bool(tick_times)
-        and float(np.percentile(np.asarray(tick_times) * 1e3, 95)) < period_ms
-        and late_fraction <= _LATE_FRACTION,
+        # One core's worth: a tick's CPU work fits in its frame and the
+        # server's thread (everything it does) is busy under 90 % of the time.
+        "sustained": bool(cpu_ticks) and cpu_p95 < period_ms and not utilisation > _MAX_UTILISATION,
+        # This run on this machine: the work's wall time fitted and frames left on time.
+        "on_schedule": bool(tick_times) and work_p95 < period_ms and late_fraction <= _LATE_FRACTION
+        and clock["skipped"] <= _SKIP_FRACTION * total,
     }
 
 
-def _trial(n: int, trials: list, **kwargs) -> bool:
+def _thread_cpu_clock(thread: threading.Thread) -> int | None:
+    try:
+        return time.pthread_getcpuclockid(thread.ident)
+    except (AttributeError, OSError, TypeError):  # not on this platform
+        return None
+
+
+def _read_cpu(clock_id: int | None) -> float:
+    return time.clock_gettime(clock_id) if clock_id is not None else math.nan
+
+
+def _trial(n: int, trials: list, **kwargs: Any) -> bool:
     # A shared machine can stall any process for a frame or two: a failed
     # trial is run once more and the better result counts.
     trial = _streams_trial(n, **kwargs)
@@ -386,30 +526,39 @@ def _trial(n: int, trials: list, **kwargs) -> bool:
 
 
 def _capacity(*, seconds: float, fps: float, lookahead: float, max_streams: int, progress) -> dict:
+    peers = _Peers()
+    try:
+        return _search(seconds=seconds, fps=fps, lookahead=lookahead, max_streams=max_streams,
+                       progress=progress, peers=peers)
+    finally:
+        peers.close()
+
+
+def _search(*, seconds: float, fps: float, lookahead: float, max_streams: int, progress, peers: _Peers) -> dict:
     trials: list = []
     good, bad = 0, None
     n = 1
     while n <= max_streams:
         if progress:
             progress(f"streams: {n} x {fps:g} fps for {seconds:g} s")
-        if not _trial(n, trials, seconds=seconds, fps=fps, lookahead=lookahead):
+        if not _trial(n, trials, seconds=seconds, fps=fps, lookahead=lookahead, peers=peers):
             bad = n
             break
         good = n
-        n *= 2
+        n = min(2 * n, max_streams) if n < max_streams else max_streams + 1
     # Bisect between the last sustained and the first late count (3 steps at most).
     steps = 0
     while bad is not None and bad - good > max(1, good // 8) and steps < 3:
         mid = (good + bad) // 2
         if progress:
             progress(f"streams: {mid} x {fps:g} fps for {seconds:g} s")
-        if _trial(mid, trials, seconds=seconds, fps=fps, lookahead=lookahead):
+        if _trial(mid, trials, seconds=seconds, fps=fps, lookahead=lookahead, peers=peers):
             good = mid
         else:
             bad = mid
         steps += 1
     counts = np.array([t["streams"] for t in trials], dtype=np.float64)
-    medians = np.array([t["work_ms"].get("p50", math.nan) for t in trials])
+    medians = np.array([t["cpu_ms"].get("p50", math.nan) for t in trials])
     fit: dict[str, float] = {}
     if len(set(counts.tolist())) >= 2 and np.all(np.isfinite(medians)):
         slope, intercept = np.polyfit(counts, medians, 1)
@@ -419,6 +568,9 @@ def _capacity(*, seconds: float, fps: float, lookahead: float, max_streams: int,
     return {
         **fit,
         "max_sustained_streams": good,
+        "max_on_schedule_streams": max(
+            (t["streams"] for t in trials if t["sustained"] and t["on_schedule"] and t["streams"] <= good), default=0
+        ),
         "first_late_streams": bad,
         "limit_reached": bad is None,
         "trial_seconds": seconds,
@@ -459,9 +611,9 @@ def run_live_benchmarks(
     Returns
     -------
     dict
-        ``latency_ms`` (p50/p99/max/mean, milliseconds), ``jitter``
-        (interval errors in ms), ``streams`` (``max_sustained_streams`` and
-        each trial), ``machine`` (CPU count).
+        ``summary`` (the headline figures), ``latency_ms`` (p50/p99/max/mean,
+        milliseconds), ``jitter`` (interval errors in ms), ``streams``
+        (``max_sustained_streams`` and each trial), ``machine`` (CPU count).
     """
     from .. import kernels
 
@@ -471,10 +623,30 @@ def run_live_benchmarks(
     trial_s = stream_trial_s if stream_trial_s is not None else (1.5 if quick else 5.0)
     import os
 
-    results: dict[str, Any] = {"machine": {"cpus": os.cpu_count()}, "fps": fps, "lookahead_s": lookahead}
+    results: dict[str, Any] = {"summary": {}, "machine": {"cpus": os.cpu_count()}, "fps": fps, "lookahead_s": lookahead}
     results.update(_latency_and_jitter(samples=samples, jitter_s=jitter_s, fps=fps, lookahead=lookahead, progress=progress))
     results["streams"] = _capacity(seconds=trial_s, fps=fps, lookahead=lookahead, max_streams=max_streams, progress=progress)
+    results["summary"] = _summary(results)
     return results
+
+
+def _summary(results: dict) -> dict:
+    """The headline figures (milliseconds; streams)."""
+    added = results["latency_ms"]["added_beyond_lookahead"]
+    jitter = results["jitter"]
+    streams = results["streams"]
+    return {
+        "added_beyond_lookahead_p50_ms": added.get("p50"),
+        "added_beyond_lookahead_p99_ms": added.get("p99"),
+        "ws_jitter_p99_ms": jitter["ws_interval_error_ms"].get("p99"),
+        "vmc_jitter_p99_ms": jitter["vmc_interval_error_ms"].get("p99"),
+        "server_tick_lateness_p99_ms": jitter["server_tick_lateness_ms"].get("p99"),
+        "streams_sustained": streams["max_sustained_streams"],
+        "streams_on_schedule": streams["max_on_schedule_streams"],
+        "streams_limit_reached": streams["limit_reached"],
+        "estimated_streams_at_half_cpu": streams.get("estimated_streams_at_half_cpu"),
+        "per_stream_us": None if "per_stream_ms" not in streams else streams["per_stream_ms"] * 1e3,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -503,7 +675,9 @@ def main(argv: list[str] | None = None) -> int:
         for t in trials:
             print(f"  {t['streams']:5d} streams: ticks {t['ticks']:5d}, skipped {t['skipped']:4d}, late {t['late']:4d}, "
                   f"work p50 {t['work_ms'].get('p50', math.nan):.2f} ms p95 {t['work_p95_ms']:.2f} ms, "
-                  f"{'ok' if t['sustained'] else 'LATE'}")
+                  f"cpu p50 {t['cpu_ms'].get('p50', math.nan):.2f} ms p95 {t['cpu_p95_ms']:.2f} ms, "
+                  f"thread busy {t['server_thread_cpu_utilisation']:.0%}, "
+                  f"{'ok' if t['sustained'] else 'LATE'}{'' if t['on_schedule'] else ' (off schedule)'}")
     return 0
 
 

@@ -50,6 +50,7 @@ __all__ = [
     "write_wav",
     "audio_output_available",
     "play_pcm",
+    "stop_playback",
 ]
 
 logger = logging.getLogger(__name__)
@@ -386,3 +387,16 @@ def play_pcm(pcm: np.ndarray, sample_rate: int) -> bool:
         logger.info("no audio playback: %s", error)
         return False
     return True
+
+
+def stop_playback() -> None:
+    """Stop what :func:`play_pcm` started (barge-in); does nothing without sounddevice."""
+    import sys
+
+    sounddevice = sys.modules.get("sounddevice")  # only if play_pcm loaded it
+    if sounddevice is None:
+        return
+    try:
+        sounddevice.stop()
+    except Exception as error:
+        logger.info("stopping playback failed: %s", error)

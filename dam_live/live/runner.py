@@ -174,8 +174,19 @@ class TickFrames(NamedTuple):
 class Output(Protocol):
     """Where frames go. The runner calls, per stream it is attached to:
     ``bind(stream, names)`` once, ``send(stream, t, seq, values)`` every tick
-    (values in ``names`` order, a reused buffer), then ``flush()`` once per
-    tick after all streams; ``stats()`` and ``close()`` when asked.
+    (values in ``names`` order, valid until the next tick), then ``flush()``
+    once per tick after all streams; ``stats()`` and ``close()`` when asked.
+
+    Optional, for speed with many streams: an output with
+    ``send_block(streams, times, seq, values)`` gets, instead of ``send``,
+    the frames of several streams at once (``values`` [shape=(len(streams),
+    len(names))], ``times`` their frame times); an output *class* with
+    ``send_group(entries, times, seq, values)`` gets the frames of all its
+    instances in a group of streams at once, ``entries`` being
+    ``(output, row, stream)`` (it must raise, if at all, before sending
+    anything: the runner then falls back to ``send`` per stream). An output
+    with ``interrupt(stream, t)`` is told of every barge-in (explicit, or a
+    new utterance over a pending one) at frame time ``t``.
 
     ``target`` (None: the stream's retarget) names the rig mapping it wants.
     """
@@ -259,6 +270,28 @@ class VmcOutput(_OutputBase):
     def send(self, stream: str, t: float, seq: int, values: np.ndarray) -> None:
         self._senders[stream].send(values)
 
+    @classmethod
+    def send_group(cls, entries: Sequence[tuple[Any, int, str]], times: np.ndarray, seq: int, values: np.ndarray) -> None:
+        """Send the frames of many streams (any VmcOutput objects): one
+        vectorised encode (:meth:`~dam_live.wire.vmc.VmcBlendEncoder.encode_block`)
+        per rig and mode, then each stream's datagrams to its own socket.
+        Raises (bad values) before anything is sent."""
+        from ..wire.vmc import shared_encoder
+
+        senders = [output._senders[stream] for output, _, stream in entries]
+        plans: dict[tuple, list[int]] = {}
+        for k, sender in enumerate(senders):
+            encoder = sender.encoder
+            plans.setdefault((encoder.names, encoder.bundled, encoder.max_datagram), []).append(k)
+        encoded = []
+        for (names, bundled, max_datagram), rows in plans.items():
+            block = values if len(rows) == len(senders) else values[rows]
+            frames = shared_encoder(names, bundled=bundled, max_datagram=max_datagram).encode_block(block)
+            encoded.append((rows, frames))
+        for rows, frames in encoded:
+            for k, datagrams in zip(rows, frames):
+                senders[k].udp.send_frame(datagrams)
+
     def stats(self) -> dict:
         return _sum_stats(s.stats() for s in self._senders.values())
 
@@ -327,17 +360,28 @@ class LiveLinkOutput(_OutputBase):
 
 
 class WebSocketOutput(_OutputBase):
-    """Frames to a :class:`~dam_live.live.websocket.FrameServer`.
+    """Frames (and speech audio) to a :class:`~dam_live.live.websocket.FrameServer`.
 
     With one stream, each tick publishes one ``frame`` message (JSON) or
     binary frame, and the server's channels message names the binary
     values. With several streams on one server, each tick publishes one
-    ``frames`` message holding every stream's frame (the server keeps only
-    the latest message per client, so per-stream messages would overwrite
-    each other); binary frames carry no stream name and are then not sent.
+    ``frames`` message holding every stream's frame, in stream order: the
+    server keeps only the latest frame message per client, so per-stream
+    messages would overwrite each other. Binary frames carry no stream name
+    and are then not sent.
+
+    The runner hands over whole retargeted blocks (:meth:`send_block`); the
+    JSON text comes from one :class:`~dam_live.wire.frames.JsonFrameEncoder`
+    for all streams, so a tick costs a few array operations and one
+    ``str.join`` whatever the stream count.
+
+    :meth:`send_audio` broadcasts ``audio`` messages; :meth:`interrupt` (the
+    runner calls it on a barge-in) broadcasts ``audio_stop`` once the
+    stream's frames reach the interrupt time, and before any later audio
+    of that stream.
 
     The server is attached with :meth:`attach` (it is created by the
-    asyncio driver); until then frames are dropped.
+    asyncio driver); until then frames and audio are dropped.
     """
 
     kind = "ws"
@@ -346,9 +390,26 @@ class WebSocketOutput(_OutputBase):
         self.target = target
         self.server = server
         self._names: dict[str, tuple[str, ...]] = {}
-        self._pending: list[tuple[str, float, int, np.ndarray]] = []
+        self._encoder: Any = None  # JsonFrameEncoder of every bound stream; built on first use
+        self._subset_encoders: OrderedDict[tuple[int, ...], Any] = OrderedDict()
+        self._layout()
+        self._stops: dict[str, float] = {}
         self.published = 0
+        self.audio_messages = 0
+        self.audio_stops = 0
         self._warned_binary = False
+
+    def _layout(self) -> None:
+        self._index = {name: i for i, name in enumerate(self._names)}
+        sizes = [len(names) for names in self._names.values()]
+        self._offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.intp)
+        self._values = np.zeros(int(self._offsets[-1]))
+        self._times = np.zeros(len(self._names))
+        self._fresh = np.zeros(len(self._names), dtype=bool)
+        self._seq = 0
+        self._blocks: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray]] = {}
+        self._encoder = None
+        self._subset_encoders.clear()
 
     def attach(self, server: Any) -> None:
         self.server = server
@@ -356,6 +417,7 @@ class WebSocketOutput(_OutputBase):
 
     def bind(self, stream: str, names: Sequence[str]) -> None:
         self._names[stream] = tuple(names)
+        self._layout()
         self._announce()
 
     def _announce(self) -> None:
@@ -366,38 +428,144 @@ class WebSocketOutput(_OutputBase):
             self.server.set_channels_message(encode_channels_message(names, stream=stream))
 
     def send(self, stream: str, t: float, seq: int, values: np.ndarray) -> None:
-        self._pending.append((stream, t, seq, values))
+        i = self._index[stream]
+        self._values[self._offsets[i] : self._offsets[i + 1]] = values
+        self._times[i] = t
+        self._fresh[i] = True
+        self._seq = seq
+
+    def send_block(self, streams: Sequence[str], times: np.ndarray, seq: int, values: np.ndarray) -> None:
+        """One tick of several streams: *values* [shape=(len(streams), n_names)]
+        in *streams* order, *times* [shape=(len(streams),)] their frame times."""
+        key = tuple(streams)
+        layout = self._blocks.get(key)
+        if layout is None:
+            rows = np.array([self._index[s] for s in key], dtype=np.intp)
+            width = {len(self._names[s]) for s in key}
+            if len(width) != 1:
+                raise ConfigError("send_block needs streams with the same number of names")
+            layout = (rows, self._offsets[rows][:, None] + np.arange(width.pop(), dtype=np.intp))
+            self._blocks[key] = layout
+        rows, flat = layout
+        self._values[flat] = values
+        self._times[rows] = times
+        self._fresh[rows] = True
+        self._seq = seq
+
+    def send_audio(self, stream: str, samples: np.ndarray, *, t: float, rate: int, encoding: str = "pcm_s16le") -> int:
+        """Broadcast a sound as ``audio`` messages (chunks of
+        :data:`~dam_live.wire.frames.DEFAULT_AUDIO_CHUNK_BYTES`).
+
+        Parameters
+        ----------
+        stream : str
+        samples : np.ndarray [shape=(N,) or (N, channels)]
+            int16 scale or floats in [-1, 1].
+        t : float
+            Frame time (stream clock, seconds) at which the first sample
+            must be heard: for speech whose phonemes were sent relative to
+            an utterance start, that start.
+        rate : int
+            Hz.
+
+        Returns
+        -------
+        int
+            Messages broadcast (0 without a server).
+
+        Raises
+        ------
+        ProtocolError
+            Bad samples or format (see :func:`~dam_live.wire.frames.encode_audio_message`).
+        """
+        from ..wire.frames import encode_audio_messages
+
+        messages = encode_audio_messages(samples, stream=stream, t=t, rate=rate, encoding=encoding)
+        if self.server is None:
+            return 0
+        if stream in self._stops:  # the stop of earlier audio must not cut this one
+            del self._stops[stream]
+            self._broadcast_stop(stream)
+        for message in messages:
+            self.server.broadcast_message(message)
+        self.audio_messages += len(messages)
+        return len(messages)
+
+    def interrupt(self, stream: str, t: float) -> None:
+        """A barge-in on *stream* at frame time *t*: ``audio_stop`` follows."""
+        if stream in self._index:
+            self._stops[stream] = min(t, self._stops.get(stream, math.inf))
+
+    def _broadcast_stop(self, stream: str) -> None:
+        from ..wire.frames import encode_audio_stop
+
+        if self.server is not None:
+            self.server.broadcast_message(encode_audio_stop(stream=stream))
+            self.audio_stops += 1
+
+    def _encoder_for(self, fresh: np.ndarray) -> Any:
+        from ..wire.frames import JsonFrameEncoder
+
+        several = len(self._names) > 1
+        if fresh.all():
+            if self._encoder is None:
+                self._encoder = JsonFrameEncoder(list(self._names.items()), frames_message=several)
+            return self._encoder, None
+        # Some streams sent nothing this tick (an output error upstream): rare.
+        rows = tuple(np.flatnonzero(fresh).tolist())
+        encoder = self._subset_encoders.get(rows)
+        if encoder is None:
+            items = list(self._names.items())
+            encoder = JsonFrameEncoder([items[i] for i in rows], frames_message=several)
+            self._subset_encoders[rows] = encoder
+            if len(self._subset_encoders) > 8:
+                self._subset_encoders.popitem(last=False)
+        flat = np.concatenate([np.arange(self._offsets[i], self._offsets[i + 1]) for i in rows]).astype(np.intp)
+        return encoder, (np.array(rows, dtype=np.intp), flat)
 
     def flush(self) -> None:
-        pending, self._pending = self._pending, []
+        fresh = self._fresh
+        if not fresh.any():
+            return
         server = self.server
-        if server is None or not pending:
-            return
-        formats = server.formats_in_use()
-        if not formats:
-            return
-        from ..wire.frames import encode_binary_frame, encode_json_frame
+        try:
+            if server is None:
+                return
+            if self._stops:
+                for stream, at in list(self._stops.items()):
+                    i = self._index[stream]
+                    if fresh[i] and self._times[i] >= at - 1e-9:
+                        del self._stops[stream]
+                        self._broadcast_stop(stream)
+            formats = server.formats_in_use()
+            if not formats:
+                return
+            from ..wire.frames import encode_binary_frame
 
-        json_text = binary = None
-        if "json" in formats:
-            texts = [encode_json_frame(self._names[s], v, stream=s, t=t, seq=q) for s, t, q, v in pending]
-            if len(self._names) == 1:
-                json_text = texts[0]
-            else:
-                json_text = '{"type":"frames","seq":%d,"frames":[%s]}' % (pending[0][2], ",".join(texts))
-        if "binary" in formats:
-            if len(self._names) == 1:
-                _, t, seq, values = pending[0]
-                binary = encode_binary_frame(values, t=t, seq=seq)
-            elif not self._warned_binary:
-                self._warned_binary = True
-                logger.warning("binary WebSocket frames are only sent when one stream uses the server")
-        server.publish(json_text=json_text, binary=binary)
-        self.published += 1
+            json_text = binary = None
+            if "json" in formats:
+                encoder, subset = self._encoder_for(fresh)
+                if subset is None:
+                    json_text = encoder.encode(self._values, times=self._times, seq=self._seq)
+                else:
+                    rows, flat = subset
+                    json_text = encoder.encode(self._values[flat], times=self._times[rows], seq=self._seq)
+            if "binary" in formats:
+                if len(self._names) == 1:
+                    binary = encode_binary_frame(self._values, t=float(self._times[0]), seq=self._seq)
+                elif not self._warned_binary:
+                    self._warned_binary = True
+                    logger.warning("binary WebSocket frames are only sent when one stream uses the server")
+            server.publish(json_text=json_text, binary=binary)
+            self.published += 1
+        finally:
+            fresh[:] = False
 
     def stats(self) -> dict:
         out = dict(self.server.stats()) if self.server is not None else {}
         out["published"] = self.published
+        out["audio_messages"] = self.audio_messages
+        out["audio_stops"] = self.audio_stops
         return out
 
 
@@ -427,7 +595,17 @@ class _Target:
         self.retargeter = retargeter
         self.names = names
         self.outputs: list = []
-        self.buffer = np.zeros(len(names))
+
+
+class _Group(NamedTuple):
+    """Streams of one bank evaluated and retargeted together (see _build_groups)."""
+
+    bank: int
+    rows: np.ndarray  # the streams' rows in the bank
+    retargeter: Retargeter | None  # None: model channels
+    blocks: list  # (output, positions in the group or None for all, stream names)
+    classes: list  # (output class with send_group, [(output, position, stream)], positions)
+    sends: list  # (position in the group, stream name, output)
 
 
 class _Stream:
@@ -541,6 +719,7 @@ class LiveRunner:
             for m, r in zip(models, rows)
         ]
         self._bank_streams = [np.array(r, dtype=np.int64) for r in rows]
+        self._bank_members = [[(i, self.streams[i].name) for i in r] for r in rows]
         self._bank_times = [np.zeros(len(r)) for r in rows]
         self._bank_offsets = [np.zeros(len(r)) for r in rows]
         for stream in self.streams:
@@ -576,20 +755,42 @@ class LiveRunner:
                     output.bind(stream.name, target.names)
 
     def _build_groups(self) -> None:
-        # Streams of one bank whose targets use the same matrix and clamp are
-        # retargeted together: one (n, C) @ (C, T) product per group and tick.
-        groups: dict[tuple, list[tuple[int, _Target]]] = {}
+        # Streams of one bank whose targets use the same matrix and clamp (or
+        # none: model channels) form a group, handled together each tick: one
+        # (n, C) @ (C, T) product, then one send_block call per output that
+        # takes blocks (WebSocketOutput) and one send per stream for the others.
+        members: dict[tuple, list[tuple[int, str, _Target]]] = {}
         for stream in self.streams:
             for target in stream.targets:
                 r = target.retargeter
-                if r is None:
-                    continue
-                key = (stream.bank_index, id(r.matrix), r.lo, r.hi)
-                groups.setdefault(key, []).append((stream.row, target))
-        self._groups = [
-            (key[0], np.array([row for row, _ in members], dtype=np.int64), [t for _, t in members])
-            for key, members in groups.items()
-        ]
+                key = (stream.bank_index, None) if r is None else (stream.bank_index, id(r.matrix), r.lo, r.hi)
+                members.setdefault(key, []).append((stream.row, stream.name, target))
+        self._groups: list[_Group] = []
+        for key, items in members.items():
+            rows = np.array([row for row, _, _ in items], dtype=np.int64)
+            block_outputs: dict[int, tuple[Any, list[int]]] = {}
+            by_class: dict[type, list[tuple[Any, int, str]]] = {}
+            sends: list[tuple[int, str, Any]] = []
+            for j, (_, name, target) in enumerate(items):
+                for output in target.outputs:
+                    if callable(getattr(output, "send_block", None)):
+                        block_outputs.setdefault(id(output), (output, []))[1].append(j)
+                    elif callable(getattr(type(output), "send_group", None)):
+                        by_class.setdefault(type(output), []).append((output, j, name))
+                    else:
+                        sends.append((j, name, output))
+            blocks = []
+            for output, positions in block_outputs.values():
+                names = tuple(items[j][1] for j in positions)
+                whole = positions == list(range(len(items)))
+                blocks.append((output, None if whole else np.array(positions, dtype=np.intp), names))
+            classes = [
+                (kind, entries, np.array([j for _, j, _ in entries], dtype=np.intp))
+                for kind, entries in by_class.items()
+            ]
+            retargeter = items[0][2].retargeter
+            self._groups.append(_Group(key[0], rows, retargeter, blocks, classes, sends))
+        self._all_outputs = self.outputs()
 
     def outputs(self) -> list:
         """Every distinct output object, in stream order."""
@@ -636,8 +837,8 @@ class LiveRunner:
             np.subtract(stream_time, self._bank_offsets[b], out=times)
             block = bank.tick(times)
             self._blocks[b] = block
-            for j, i in enumerate(self._bank_streams[b]):
-                frames[i] = StreamFrame(self.streams[i].name, float(times[j]), tick.index, block[j])
+            for (i, name), t, row in zip(self._bank_members[b], times.tolist(), block):
+                frames[i] = StreamFrame(name, t, tick.index, row)
         return TickFrames(tick, stream_time, frames)
 
     def emit(self, result: TickFrames) -> None:
@@ -646,27 +847,44 @@ class LiveRunner:
         An output that fails is logged (once per kind of failure) and
         counted in ``stats()["output_errors"]``; the others still get the frame.
         """
-        touched: dict[int, Any] = {}
-        for bank_index, rows, targets in self._groups:
-            block = self._blocks[bank_index]
+        seq = result.tick.index
+        for group in self._groups:
+            block = self._blocks[group.bank]
             if block is None:
                 continue
-            values = targets[0].retargeter.apply_block(block[rows])
-            for j, target in enumerate(targets):
-                target.buffer = values[j]
-        for stream, frame in zip(self.streams, result.frames):
-            for target in stream.targets:
-                values = frame.weights if target.retargeter is None else target.buffer
-                for output in target.outputs:
-                    touched[id(output)] = output
-                    try:
-                        output.send(stream.name, frame.t, frame.seq, values)
-                    except Exception as error:  # an output bug must not stop the others
-                        self._output_failed(output, error)
-        for output in touched.values():
+            values = block[group.rows]
+            if group.retargeter is not None:
+                values = group.retargeter.apply_block(values)
+            times = self._bank_times[group.bank][group.rows]
+            for output, positions, names in group.blocks:
+                try:
+                    if positions is None:
+                        output.send_block(names, times, seq, values)
+                    else:
+                        output.send_block(names, times[positions], seq, values[positions])
+                except Exception as error:  # an output bug must not stop the others
+                    self._output_failed(output, error)
+            for kind, entries, positions in group.classes:
+                try:
+                    kind.send_group(entries, times[positions], seq, values[positions])
+                except Exception:
+                    # Nothing was sent: now stream by stream, so one bad
+                    # output or frame does not silence the others.
+                    self._send_each(entries, times, seq, values)
+            if group.sends:
+                self._send_each([(output, j, name) for j, name, output in group.sends], times, seq, values)
+        for output in self._all_outputs:
             try:
                 output.flush()
             except Exception as error:
+                self._output_failed(output, error)
+
+    def _send_each(self, entries: Sequence[tuple[Any, int, str]], times: np.ndarray, seq: int, values: np.ndarray) -> None:
+        time_list = times.tolist()
+        for output, j, name in entries:
+            try:
+                output.send(name, time_list[j], seq, values[j])
+            except Exception as error:  # an output bug must not stop the others
                 self._output_failed(output, error)
 
     def _output_failed(self, output: Any, error: Exception) -> None:
@@ -777,6 +995,7 @@ class LiveRunner:
                 ev.interrupt(start)
                 stream.last_time = start
                 self.counters["implicit_interrupts"] += 1
+                self._notify_interrupt(stream, start)
             else:
                 ev.end_utterance(start)
             stream.base = start
@@ -799,12 +1018,24 @@ class LiveRunner:
             ev.interrupt(t)
             stream.last_time = t if stream.last_time is None else max(stream.last_time, t)
             self.counters["interrupts"] += 1
+            self._notify_interrupt(stream, t)
             return [encode_ack("interrupt", id=message.id, stream=stream.name, at=t, t=s_now)]
         if isinstance(message, OffsetMessage):
             stream.offset = message.seconds
             self._sync_offsets()
             return [encode_ack("offset", id=message.id, stream=stream.name, seconds=stream.offset, t=s_now)]
         raise protocol_error("unknown_type", f"unhandled message {type(message).__name__}")
+
+    def _notify_interrupt(self, stream: _Stream, t: float) -> None:
+        # Outputs that play audio (WebSocketOutput) stop it at the barge-in.
+        for target in stream.targets:
+            for output in target.outputs:
+                hook = getattr(output, "interrupt", None)
+                if callable(hook):
+                    try:
+                        hook(stream.name, t)
+                    except Exception as error:
+                        self._output_failed(output, error)
 
     def _check_ahead(self, t: float, s_now: float, what: str) -> None:
         if t > s_now + self.max_ahead:
@@ -931,8 +1162,11 @@ class LiveServer:
         self.on_tick = on_tick
         self._stopping = False
         self._wake: Any = None
-        #: Seconds of work (step, emit, on_tick) of the latest ticks.
+        #: Seconds of work (step, emit, on_tick) of the latest ticks: wall
+        #: clock, and CPU time of the loop's thread (what other processes
+        #: on the machine cannot inflate).
         self.tick_seconds: deque = deque(maxlen=4096)
+        self.tick_cpu_seconds: deque = deque(maxlen=4096)
 
     def handle(self, data: str | bytes | Message, client: Any = "local") -> list[str]:
         """Inbound hook for every transport: a message in, replies out."""
@@ -975,6 +1209,7 @@ class LiveServer:
                 if end is not None and now >= end:
                     break
                 started = time.perf_counter()
+                cpu_started = time.thread_time()
                 result = runner.step(now)
                 if result is not None:
                     runner.emit(result)
@@ -984,6 +1219,7 @@ class LiveServer:
                         except Exception:
                             logger.exception("on_tick callback failed")
                     self.tick_seconds.append(time.perf_counter() - started)
+                    self.tick_cpu_seconds.append(time.thread_time() - cpu_started)
                     if until is not None and until():
                         break
                 deadline = runner.next_due()

@@ -165,13 +165,26 @@ class UdpSender:
         bool
             True if the frame was due and every datagram went out.
         """
-        if not self._due():
+        if self._period and not self._due():
             self.skipped += 1
             return False
         self.frames += 1
+        if self.closed:
+            for _ in datagrams:
+                self._count_error("EBADF", "sender is closed")
+            return False
+        # send() inlined: this runs for every stream at every tick.
+        sock = self._sock
         ok = True
         for datagram in datagrams:
-            ok = self.send(datagram) and ok
+            try:
+                sock.send(datagram)
+            except OSError as error:
+                self._count_error(errno.errorcode.get(error.errno or 0, type(error).__name__), str(error))
+                ok = False
+                continue
+            self.sent += 1
+            self.bytes_sent += len(datagram)
         return ok
 
     def _count_error(self, code: str, detail: str) -> None:

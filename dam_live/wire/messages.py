@@ -218,9 +218,7 @@ Message = Union[
 # -- errors -------------------------------------------------------------------
 def protocol_error(code: str, message: str) -> ProtocolError:
     """A ProtocolError carrying ``code`` (one of :data:`ERROR_CODES`)."""
-    error = ProtocolError(message)
-    error.code = code if code in ERROR_CODES else "bad_field"  # type: ignore[attr-defined]
-    return error
+    return ProtocolError(message, code=code if code in ERROR_CODES else "bad_field")
 
 
 def error_code(error: BaseException) -> str:

@@ -20,12 +20,13 @@ Everything here is pure: values in, datagrams out.
 from __future__ import annotations
 
 import struct
+import threading
 from functools import lru_cache
 from typing import Sequence
 
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, ProtocolError
 from .osc import (
     BUNDLE_HEADER_SIZE,
     BUNDLE_TAG,
@@ -48,6 +49,7 @@ __all__ = [
     "encode_ok",
     "encode_time",
     "VmcBlendEncoder",
+    "shared_encoder",
     "encode_blend_frame",
 ]
 
@@ -85,12 +87,19 @@ def encode_time(t: float) -> bytes:
     return encode_message(TIME_ADDRESS, (float(t),), types="f")
 
 
+#: The largest float32, and its square (about 1.2e77).
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+_SQUARE_LIMIT = _FLOAT32_MAX**2
+
+
 class VmcBlendEncoder:
     """Encodes blend-shape frames for a fixed list of names.
 
-    The address, type tags and padded name of every Val message, and the
-    split of the frame into bundles, are computed once here; :meth:`encode`
-    only packs the float32 values.
+    Every datagram of a frame is built once here, with its address, type
+    tags, padded names and element sizes, into one buffer; the value slots
+    are 4-byte aligned (OSC pads everything to 4 bytes), so :meth:`encode`
+    writes all values with one vectorised assignment through a big-endian
+    float32 view of the buffer and copies the datagrams out.
 
     Parameters
     ----------
@@ -130,6 +139,13 @@ class VmcBlendEncoder:
                 struct.pack(">i", len(head) + 4) + head for head in self._val_heads
             ]
             self._plan = self._split_plan()
+            datagrams = []
+            for number, indices in enumerate(self._plan):
+                parts = [(_BUNDLE_HEAD, None)]
+                parts.extend((self._element_heads[i], i) for i in indices)
+                if number == len(self._plan) - 1:
+                    parts.append((_APPLY_ELEMENT, None))
+                datagrams.append(parts)
         else:
             largest = max([len(h) + 4 for h in self._val_heads] + [len(APPLY_MESSAGE)])
             if largest > self.max_datagram:
@@ -137,6 +153,32 @@ class VmcBlendEncoder:
                     f"max_datagram={self.max_datagram} is smaller than a "
                     f"{largest}-byte VMC message"
                 )
+            datagrams = [[(head, i)] for i, head in enumerate(self._val_heads)]
+            datagrams.append([(APPLY_MESSAGE, None)])
+        self._build_template(datagrams)
+
+    def _build_template(self, datagrams: list[list[tuple[bytes, int | None]]]) -> None:
+        # datagrams: per datagram, (constant bytes, index of the value that
+        # follows them or None). Everything is a multiple of 4 bytes long.
+        buffer = bytearray()
+        slots = np.zeros(len(self.names), dtype=np.intp)
+        bounds = []
+        for parts in datagrams:
+            begin = len(buffer)
+            for constant, index in parts:
+                buffer += constant
+                if index is not None:
+                    slots[index] = len(buffer) // 4
+                    buffer += b"\x00\x00\x00\x00"
+            bounds.append((begin, len(buffer)))
+        assert len(buffer) % 4 == 0
+        self._buffer = buffer
+        self._view = np.frombuffer(buffer, dtype=">f4")  # writes go into the buffer
+        self._memory = memoryview(buffer)
+        self._slots = slots
+        self._bounds = bounds
+        self._lock = threading.Lock()  # the buffer is shared: encode stays thread-safe
+        self._block_rows = 0  # encode_block's buffer: that many copies of the template
 
     def _split_plan(self) -> list[list[int]]:
         # Greedy in name order; Apply joins the last bundle if it fits.
@@ -169,7 +211,7 @@ class VmcBlendEncoder:
     @property
     def datagram_count(self) -> int:
         """Number of datagrams each :meth:`encode` call returns."""
-        return len(self._plan) if self.bundled else len(self.names) + 1
+        return len(self._bounds)
 
     def encode(self, values: np.ndarray | Sequence[float]) -> list[bytes]:
         """Encode one frame.
@@ -190,26 +232,67 @@ class VmcBlendEncoder:
             If *values* has the wrong length or a value is not finite (as
             float32).
         """
-        raw = as_float32(values, len(self.names), self.names, what="VMC frame").tobytes()
-        if not self.bundled:
-            out = [head + raw[4 * i : 4 * i + 4] for i, head in enumerate(self._val_heads)]
-            out.append(APPLY_MESSAGE)
-            return out
-        heads = self._element_heads
-        out = []
-        last = len(self._plan) - 1
-        for number, indices in enumerate(self._plan):
-            parts = [_BUNDLE_HEAD]
-            parts.extend(heads[i] + raw[4 * i : 4 * i + 4] for i in indices)
-            if number == last:
-                parts.append(_APPLY_ELEMENT)
-            out.append(b"".join(parts))
-        return out
+        array = np.asarray(values, dtype=np.float64)
+        # One dot product checks every value: NaN and inf make it fail, and
+        # a sum of squares within float32 range bounds each value, so the
+        # float32 assignment below cannot overflow. Otherwise the exact check
+        # (as the old per-value packing did) decides, and raises if needed.
+        if array.shape != self._slots.shape or not np.dot(array, array) <= _SQUARE_LIMIT:
+            array = as_float32(values, len(self.names), self.names, what="VMC frame")
+        memory = self._memory
+        with self._lock:
+            self._view[self._slots] = array
+            return [bytes(memory[begin:end]) for begin, end in self._bounds]
+
+    def encode_block(self, values: np.ndarray) -> list[list[bytes]]:
+        """Encode several frames at once (several streams with these names).
+
+        Parameters
+        ----------
+        values : np.ndarray [shape=(n_frames, len(names))]
+
+        Returns
+        -------
+        list of list of bytes
+            Per frame, the datagrams :meth:`encode` would return.
+
+        Raises
+        ------
+        ProtocolError
+            As :meth:`encode`, for the first bad frame.
+        """
+        array = np.asarray(values, dtype=np.float64)
+        if array.ndim != 2 or array.shape[1] != len(self.names):
+            raise ProtocolError(f"VMC frames need shape (n, {len(self.names)}), got {array.shape}")
+        # Within float32 range (NaN fails the test); else the exact check row
+        # by row. Not a dot product: BLAS would thread it, slowly, on a busy machine.
+        if array.size and not np.abs(array).max() <= _FLOAT32_MAX:
+            return [self.encode(row) for row in array]
+        count = array.shape[0]
+        with self._lock:
+            if self._block_rows != count:
+                # count copies of the template, one after the other
+                self._block = bytearray(bytes(self._buffer) * count)
+                self._block_view = np.frombuffer(self._block, dtype=">f4").reshape(count, -1)
+                self._block_memory = memoryview(self._block)
+                self._block_rows = count
+            self._block_view[:, self._slots] = array
+            memory, size, bounds = self._block_memory, len(self._buffer), self._bounds
+            return [[bytes(memory[r + begin : r + end]) for begin, end in bounds] for r in range(0, count * size, size)]
 
 
 @lru_cache(maxsize=32)
 def _cached_encoder(names: tuple[str, ...], bundled: bool, max_datagram: int) -> VmcBlendEncoder:
     return VmcBlendEncoder(names, bundled=bundled, max_datagram=max_datagram)
+
+
+def shared_encoder(
+    names: Sequence[str], *, bundled: bool = True, max_datagram: int = DEFAULT_MAX_DATAGRAM
+) -> VmcBlendEncoder:
+    """One :class:`VmcBlendEncoder` per (names, bundled, max_datagram) for the
+    whole process (cached), e.g. for :meth:`VmcBlendEncoder.encode_block`
+    over many streams with the same rig."""
+    return _cached_encoder(tuple(names), bool(bundled), int(max_datagram))
 
 
 def encode_blend_frame(

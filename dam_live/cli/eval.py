@@ -1,0 +1,103 @@
+"""``dam-live eval``: score DAM against the paper's baselines on held-out data."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+__all__ = ["register"]
+
+_DESCRIPTION = """\
+Score a DAM model, the same model through the streaming evaluator, the two
+baselines of the paper (Cohen-Massaro, MMM) and two floors (each phoneme's
+mean pose held; the mean pose) on held-out utterances: RMSE per frame and
+channel, the ratios DAM / Cohen-Massaro and DAM / MMM beside the paper's
+0.61 and 0.66, and per-channel RMSE and correlation.
+
+The baselines are fitted on the --train utterances. With --test, every model
+is scored on those (they must share no utterance id with --train, nor with
+the model's own training data); DAM is the given model. Without --test,
+--train is split by a hash of each utterance id (--test-fraction, default
+0.2: an id is a test id when sha256("dam_live-split-v1:" + id) < 0.2), DAM is
+re-fitted on the training part with the model's settings, and all are scored
+on the rest. Streaming DAM gets each phoneme --lookahead seconds before it
+starts, as a live source would. Fitting the baselines takes a few minutes on
+a full data set.
+
+examples:
+  dam-live eval --train ../shared/data/grid-s1
+  dam-live eval --model m.json --train train/ --test test/ --json
+  dam-live eval --train ../shared/data/grid-s1 --plot fig3.png
+"""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "eval",
+        help="score DAM against the paper's baselines on held-out data",
+        description=_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--model", metavar="FILE", help="DAM model JSON file (default: the embedded model)")
+    parser.add_argument("--train", nargs="+", required=True, metavar="DATA", help="training data folders or files")
+    parser.add_argument("--test", nargs="+", metavar="DATA", help="test data folders or files (default: split --train)")
+    parser.add_argument(
+        "--test-fraction", type=float, default=0.2, metavar="F",
+        help="share of --train held out when there is no --test (default: 0.2)",
+    )
+    parser.add_argument(
+        "--lookahead", type=float, metavar="SECONDS",
+        help="seconds before its start a phoneme reaches the streaming evaluator (default: 0.1)",
+    )
+    refit = parser.add_mutually_exclusive_group()
+    refit.add_argument("--refit", dest="refit", action="store_true", default=None,
+                       help="re-fit DAM on the training data even with --test")
+    refit.add_argument("--no-refit", dest="refit", action="store_false",
+                       help="score the given model as it is even without --test (it must not have "
+                       "been trained on the test utterances)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--plot", metavar="PNG", help="draw one test utterance's curves against every model's")
+    parser.add_argument("--plot-uid", metavar="ID", help="the utterance to draw (default: the first test one)")
+    parser.add_argument("--limit", type=int, metavar="N", help="load only the first N utterances of each set")
+    parser.add_argument("--skip-bad", action="store_true", help="skip (and count) bad utterances instead of stopping")
+    parser.add_argument("--no-progress", action="store_true", help="no progress messages")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from ..errors import ConfigError
+    from ..io.dataset import load_dataset
+    from ..model import load_default_model, load_model
+    from ..train.evaluate import DEFAULT_LOOKAHEAD, evaluate, format_report, plot_utterance, public_report
+
+    lookahead = DEFAULT_LOOKAHEAD if args.lookahead is None else args.lookahead
+    if not lookahead >= 0:
+        raise ConfigError(f"--lookahead must be >= 0 seconds, got {args.lookahead}")
+    started = time.perf_counter()
+    quiet = args.no_progress
+
+    def log(line: str) -> None:
+        if not quiet:
+            print(f"dam-live eval: [{time.perf_counter() - started:5.0f} s] {line}", file=sys.stderr, flush=True)
+
+    model = load_model(args.model) if args.model else load_default_model()
+    train, _ = load_dataset(args.train, skip_bad=args.skip_bad, limit=args.limit)
+    test = None
+    if args.test:
+        test, _ = load_dataset(args.test, skip_bad=args.skip_bad, limit=args.limit)
+    log(f"loaded {len(train)} training{'' if test is None else f' and {len(test)} test'} utterances")
+    report = evaluate(
+        train, test, model=model, test_fraction=args.test_fraction, refit=args.refit,
+        lookahead=lookahead, log=log,
+    )
+    if args.plot:
+        uid = plot_utterance(report, args.plot, uid=args.plot_uid)
+        log(f"drew {uid} into {args.plot}")
+    if args.json:
+        print(json.dumps(public_report(report), indent=1))
+    else:
+        print(format_report(report))
+    return 0

@@ -1,0 +1,167 @@
+"""``dam-live train``: fit a DAM model to captures with phone alignments."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+__all__ = ["register"]
+
+_DESCRIPTION = """\
+Fit a Dominated Animeme Model to recorded blend-shape curves with phone
+alignments (the paper's EM-style fit: ridge least squares for the animeme
+polynomials, a bounded L-BFGS search for the spans).
+
+DATA: folders of <id>.csv (Live Link Face or time CSV) + <id>.TextGrid
+(phones tier) pairs, or single files.
+
+Every phoneme with at least --min-frames frames gets a class; the others
+(unseen in the data) fall back to a similar class, listed in the output and
+in the model's metadata. --holdout F leaves out the utterances of the hash
+test split that 'dam-live eval' uses (a fraction F of the ids), so the model
+can be scored honestly on them afterwards.
+
+examples:
+  dam-live train ../shared/data/grid-s1 --channels mouth --out model.json
+  dam-live train caps/ --channels JawOpen,MouthClose,MouthPucker --form normalised --out m.json
+"""
+
+
+# The defaults of dam_live.train.fit.FIT_DEFAULTS, repeated here so that
+# registering the command does not import numpy (tests/test_cli_train.py
+# checks they agree).
+DEFAULTS = {
+    "order": 3, "output_form": "sum", "ridge": 1.0, "truncation": 3.0, "duration_cap": 0.3,
+    "lead": 0.0, "min_frames": 25, "max_rounds": 30, "tolerance": 1e-5, "significant_digits": 7,
+}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    D = DEFAULTS
+    parser = subparsers.add_parser(
+        "train",
+        help="fit a DAM model to captures with phone alignments",
+        description=_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("data", nargs="+", metavar="DATA", help="data folders or files")
+    parser.add_argument("--out", required=True, metavar="FILE", help="model JSON file to write")
+    parser.add_argument(
+        "--channels", default="mouth", metavar="SPEC",
+        help="channel groups (mouth, jaw, lips, eyes, brows, all) and/or names, comma-separated "
+        "(default: mouth = the jaw, mouth, cheek and tongue shapes in the data)",
+    )
+    parser.add_argument("--order", type=int, default=D["order"], help=f"polynomial order M (default: {D['order']})")
+    parser.add_argument(
+        "--form", choices=("sum", "normalised"), default=D["output_form"],
+        help=f"output form (default: {D['output_form']})",
+    )
+    parser.add_argument("--ridge", type=float, default=D["ridge"], help=f"ridge strength lambda (default: {D['ridge']:g})")
+    parser.add_argument(
+        "--truncation", type=float, default=D["truncation"],
+        help=f"spans beyond which an instance is ignored (default: {D['truncation']:g})",
+    )
+    parser.add_argument(
+        "--duration-cap", type=float, default=D["duration_cap"], metavar="SECONDS",
+        help=f"cap on the duration used for spans (default: {D['duration_cap']:g})",
+    )
+    parser.add_argument(
+        "--per-channel-spans", action="store_true", help="fit one span per class and channel (sigma (K, C))"
+    )
+    parser.add_argument(
+        "--separate-spans", action="store_true", help="fit carry-over spans apart from anticipation (sigma_after)"
+    )
+    parser.add_argument("--learn-lead", action="store_true", help="fit the lead time (seconds the mouth leads the audio)")
+    parser.add_argument("--lead", type=float, default=D["lead"], metavar="SECONDS", help="lead time, or its start value")
+    parser.add_argument(
+        "--min-frames", type=int, default=D["min_frames"],
+        help=f"frames a phoneme needs for its own class (default: {D['min_frames']})",
+    )
+    parser.add_argument("--max-rounds", type=int, default=D["max_rounds"], help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--tolerance", type=float, default=D["tolerance"],
+        help=f"stop when E falls by less than this fraction per round (default: {D['tolerance']:g})",
+    )
+    parser.add_argument(
+        "--digits", type=int, default=D["significant_digits"],
+        help=f"significant digits of the saved numbers (default: {D['significant_digits']})",
+    )
+    parser.add_argument(
+        "--holdout", type=float, metavar="FRACTION",
+        help="leave out the hash test split of this fraction (the one 'dam-live eval' uses)",
+    )
+    parser.add_argument("--limit", type=int, metavar="N", help="use only the first N utterances")
+    parser.add_argument("--skip-bad", action="store_true", help="skip (and count) bad utterances instead of stopping")
+    parser.add_argument("--name", metavar="TEXT", help="model name in the metadata")
+    parser.add_argument("--credit", metavar="TEXT", help="data credit / licence note stored in the metadata")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from ..errors import ConfigError
+    from ..io.dataset import load_dataset
+    from ..train.evaluate import SPLIT_SALT, split_utterances
+    from ..train.fit import fit_dam
+
+    started = time.perf_counter()
+    progress = not args.no_progress and sys.stderr.isatty()
+    utterances, report = load_dataset(args.data, skip_bad=args.skip_bad, limit=args.limit, progress=progress)
+    loaded = time.perf_counter() - started
+    metadata: dict = {"training": {"data": [str(p) for p in args.data]}}
+    if report.skipped:
+        metadata["training"]["skipped"] = report.summary()
+    if args.holdout is not None:
+        if not 0.0 < args.holdout < 1.0:
+            raise ConfigError(f"--holdout must be between 0 and 1, got {args.holdout}")
+        utterances, held_out = split_utterances(utterances, test_fraction=args.holdout)
+        metadata["training"]["split"] = {
+            "rule": f"test if sha256('{SPLIT_SALT}:' + uid) < {args.holdout:g}",
+            "test_fraction": args.holdout,
+            "held_out": len(held_out),
+        }
+    if args.name:
+        metadata["name"] = args.name
+    if args.credit:
+        metadata["credit"] = args.credit
+    result = fit_dam(
+        utterances,
+        channels=args.channels,
+        progress=progress,
+        metadata=metadata,
+        order=args.order,
+        output_form=args.form,
+        ridge=args.ridge,
+        truncation=args.truncation,
+        duration_cap=args.duration_cap,
+        per_channel_spans=args.per_channel_spans,
+        separate_spans=args.separate_spans,
+        learn_lead=args.learn_lead,
+        lead=args.lead,
+        min_frames=args.min_frames,
+        max_rounds=args.max_rounds,
+        tolerance=args.tolerance,
+        significant_digits=args.digits,
+    )
+    model = result.model
+    model.save(args.out)
+    info = result.info
+    err = sys.stderr
+    print(
+        f"dam-live train: {info['n_utterances']} utterances ({info['n_frames']} frames), "
+        f"{model.n_channels} channels, {model.n_classes} classes, order {model.order}, {model.output_form} form",
+        file=err,
+    )
+    if info["fallback_reasons"]:
+        print("dam-live train: fallbacks: " + ", ".join(
+            f"{p} -> {model.fallbacks[p]} ({why.split(':')[0]})" for p, why in info["fallback_reasons"].items()
+        ), file=err)
+    print(
+        f"dam-live train: train RMSE {result.train_rmse:.5f} after {result.rounds} rounds"
+        f"{'' if result.converged else ' (not converged)'}; load {loaded:.1f} s, fit {result.seconds:.1f} s",
+        file=err,
+    )
+    print(f"dam-live train: wrote {args.out}", file=err)
+    return 0

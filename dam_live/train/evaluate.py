@@ -1,0 +1,464 @@
+"""Held-out evaluation of DAM against the paper's baselines.
+
+The score is the root mean square error per frame and channel (signals in
+[0, 1]) on held-out utterances, over the model's channels that the test
+data has, for:
+
+``dam``
+    the DAM model, offline (:func:`dam_live.synth.synthesize`);
+``dam_stream``
+    the same model through :class:`dam_live.stream.StreamingEvaluator` as a
+    live source would drive it: each phoneme is pushed when the frame clock
+    reaches its start minus :data:`DEFAULT_LOOKAHEAD` seconds, and every
+    frame is asked for at its own time, so coarticulation with phonemes not
+    yet known is lost;
+``cohen_massaro``, ``mmm``, ``static``, ``mean_pose``
+    the baselines and floors of :mod:`dam_live.train.baselines`, fitted on
+    the training utterances only.
+
+Splits are by a hash of the utterance id (:func:`split_uids`): utterance
+*u* is a test utterance when ``sha256(salt + ":" + u)``, read as a fraction
+of 2**64 from its first 8 bytes, is below the test fraction (default 0.2,
+salt ``"dam_live-split-v1"``). An utterance's side never depends on which
+other utterances are present, and the same ids always split the same way.
+Hyper-parameters are chosen on a second hash split inside the training part
+(:func:`dam_live.train.baselines.validation_split`), never on the test part.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from ..errors import TrainingError
+from ..io.capture import Utterance
+from ..model import DamModel
+from .channels import MAIN_CHANNELS
+
+__all__ = [
+    "DEFAULT_LOOKAHEAD",
+    "DEFAULT_TEST_FRACTION",
+    "SPLIT_SALT",
+    "PAPER_RATIOS",
+    "MODEL_ORDER",
+    "hash_fraction",
+    "split_uids",
+    "split_utterances",
+    "predict_offline",
+    "predict_streaming",
+    "score_predictions",
+    "fit_baselines",
+    "evaluate",
+    "format_report",
+    "plot_utterance",
+]
+
+#: Seconds before its start that a phoneme reaches the streaming evaluator
+#: in the ``dam_stream`` score: what a live aligner or TTS engine that emits
+#: phonemes 100 ms ahead of the audio would give.
+DEFAULT_LOOKAHEAD = 0.1
+#: Share of utterances held out for testing.
+DEFAULT_TEST_FRACTION = 0.2
+#: Salt of the test split's hash.
+SPLIT_SALT = "dam_live-split-v1"
+#: The seed paper's ratios (Figure 3: DAM 0.0524, Cohen-Massaro 0.0858, MMM 0.0793).
+PAPER_RATIOS = {"dam/cohen_massaro": 0.61, "dam/mmm": 0.66}
+#: Report order of the scored models.
+MODEL_ORDER = ("dam", "dam_stream", "cohen_massaro", "mmm", "static", "mean_pose")
+
+_LABELS = {
+    "dam": "DAM (offline)",
+    "dam_stream": "DAM (streaming)",
+    "cohen_massaro": "Cohen-Massaro",
+    "mmm": "MMM",
+    "static": "static poses",
+    "mean_pose": "mean pose",
+}
+
+
+def hash_fraction(uid: str, salt: str = SPLIT_SALT) -> float:
+    """A number in [0, 1) fixed by *uid* and *salt* (first 8 bytes of SHA-256)."""
+    digest = hashlib.sha256(f"{salt}:{uid}".encode("utf-8")).digest()
+    return int.from_bytes(digest[:8], "big") / 2.0**64
+
+
+def split_uids(
+    uids: Sequence[str], *, test_fraction: float = DEFAULT_TEST_FRACTION, salt: str = SPLIT_SALT
+) -> tuple[list[str], list[str]]:
+    """(train, test) ids, in their given order; see the module docstring.
+
+    Raises
+    ------
+    TrainingError
+        A fraction outside (0, 1), or a split that leaves one side empty.
+    """
+    if not 0.0 < test_fraction < 1.0:
+        raise TrainingError(f"test fraction must be between 0 and 1, got {test_fraction!r}")
+    test = [u for u in uids if hash_fraction(u, salt) < test_fraction]
+    train = [u for u in uids if hash_fraction(u, salt) >= test_fraction]
+    if not train or not test:
+        raise TrainingError(
+            f"splitting {len(uids)} utterances at {test_fraction:g} leaves "
+            f"{len(train)} for training and {len(test)} for testing: give more utterances"
+        )
+    return train, test
+
+
+def split_utterances(
+    utterances: Sequence[Utterance], *, test_fraction: float = DEFAULT_TEST_FRACTION, salt: str = SPLIT_SALT
+) -> tuple[list[Utterance], list[Utterance]]:
+    """:func:`split_uids` applied to utterances."""
+    train, _ = split_uids([u.uid for u in utterances], test_fraction=test_fraction, salt=salt)
+    keep = set(train)
+    return [u for u in utterances if u.uid in keep], [u for u in utterances if u.uid not in keep]
+
+
+def _columns(model_channels: Sequence[str], channels: Sequence[str]) -> list[int]:
+    index = {c: i for i, c in enumerate(model_channels)}
+    return [index[c] for c in channels]
+
+
+def predict_offline(model: DamModel, utterance: Utterance, channels: Sequence[str]) -> np.ndarray:
+    """DAM frames [shape=(T, len(channels))] at the utterance's frame times."""
+    from ..synth import synthesize
+
+    frames = synthesize(model, utterance.events, utterance.times, strict=False)
+    return frames[:, _columns(model.channels, channels)]
+
+
+def predict_streaming(
+    model: DamModel, utterance: Utterance, channels: Sequence[str], *, lookahead: float = DEFAULT_LOOKAHEAD
+) -> np.ndarray:
+    """DAM frames through the streaming evaluator, driven as a live source.
+
+    Each event is pushed once the frame clock reaches ``start - lookahead``;
+    each frame is asked for at its own time, after the pushes due by then.
+    """
+    from ..stream import StreamingEvaluator
+
+    evaluator = StreamingEvaluator(model, strict=False)
+    events = utterance.events
+    out = np.empty((len(utterance.times), model.n_channels))
+    k = 0
+    for i, t in enumerate(np.asarray(utterance.times, np.float64)):
+        while k < len(events) and events[k].start - lookahead <= t:
+            evaluator.push(events[k])
+            k += 1
+        out[i] = evaluator.frame(float(t))
+    return out[:, _columns(model.channels, channels)]
+
+
+def _pearson(a: np.ndarray, b: np.ndarray) -> float | None:
+    a, b = a - a.mean(), b - b.mean()
+    denominator = math.sqrt(float(np.sum(a * a)) * float(np.sum(b * b)))
+    return None if denominator == 0.0 else float(np.sum(a * b) / denominator)
+
+
+def score_predictions(
+    predictions: Sequence[np.ndarray], targets: Sequence[np.ndarray], channels: Sequence[str]
+) -> dict[str, Any]:
+    """RMSE per frame and channel, and per main channel RMSE and correlation.
+
+    Parameters
+    ----------
+    predictions, targets : sequences of np.ndarray [shape=(T_u, C)], per utterance
+    channels : the C channel names
+
+    Returns
+    -------
+    dict
+        ``{"rmse": float, "per_channel": {name: {"rmse": float, "corr": float | None}}}``;
+        a main channel given as a Left/Right pair (MouthSmile) is scored on
+        the average of the two, and main channels the data lacks are left out.
+    """
+    prediction = np.concatenate([np.asarray(p, np.float64) for p in predictions])
+    target = np.concatenate([np.asarray(t, np.float64) for t in targets])
+    if prediction.shape != target.shape:
+        raise TrainingError(f"prediction shape {prediction.shape} does not match the data's {target.shape}")
+    result: dict[str, Any] = {"rmse": float(np.sqrt(np.mean((prediction - target) ** 2)))}
+    per_channel = {}
+    index = {c: i for i, c in enumerate(channels)}
+    for name, members in MAIN_CHANNELS.items():
+        if not all(m in index for m in members):
+            continue
+        columns = [index[m] for m in members]
+        p, t = prediction[:, columns].mean(axis=1), target[:, columns].mean(axis=1)
+        per_channel[name] = {"rmse": float(np.sqrt(np.mean((p - t) ** 2))), "corr": _pearson(p, t)}
+    result["per_channel"] = per_channel
+    return result
+
+
+def fit_baselines(
+    train: Sequence[Utterance],
+    channels: Sequence[str],
+    *,
+    min_frames: int = 25,
+    progress: bool = False,
+    power: float = 1.0,
+) -> dict[str, Any]:
+    """Fit Cohen-Massaro, MMM and the two floors on *train* (DAM's class rule)."""
+    from .baselines import fit_cohen_massaro, fit_mean_pose, fit_mmm, fit_static
+    from .fit import choose_classes, pack_utterances
+
+    classes, fallbacks, _ = choose_classes(pack_utterances(train, channels), min_frames=min_frames)
+    common = dict(channels=tuple(channels), classes=classes, fallbacks=fallbacks)
+    return {
+        "cohen_massaro": fit_cohen_massaro(train, power=power, progress=progress, **common),
+        "mmm": fit_mmm(train, progress=progress, **common),
+        "static": fit_static(train, **common),
+        "mean_pose": fit_mean_pose(train, channels=tuple(channels)),
+    }
+
+
+def _check_disjoint(train: Sequence[Utterance], test: Sequence[Utterance]) -> None:
+    overlap = sorted({u.uid for u in train} & {u.uid for u in test})
+    if overlap:
+        raise TrainingError(
+            f"{len(overlap)} utterance(s) are both training and test data "
+            f"({', '.join(overlap[:5])}{', ...' if len(overlap) > 5 else ''}): the test set must be held out"
+        )
+
+
+def _model_training_uids(model: DamModel) -> set[str] | None:
+    training = model.metadata.get("training") if isinstance(model.metadata, Mapping) else None
+    uids = training.get("utterances") if isinstance(training, Mapping) else None
+    return set(uids) if isinstance(uids, list) else None
+
+
+def evaluate(
+    train: Sequence[Utterance],
+    test: Sequence[Utterance] | None = None,
+    *,
+    model: DamModel,
+    test_fraction: float = DEFAULT_TEST_FRACTION,
+    refit: bool | None = None,
+    lookahead: float = DEFAULT_LOOKAHEAD,
+    progress: bool = False,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Score DAM, streaming DAM, the baselines and the floors on held-out utterances.
+
+    Parameters
+    ----------
+    train : sequence of Utterance
+        Training utterances (the baselines are fitted on them).
+    test : sequence of Utterance, optional
+        Test utterances; must share no id with *train*, nor with the
+        utterances *model* records as its training data. Default: *train*
+        is split by :func:`split_uids` (``test_fraction``).
+    model : DamModel
+        The DAM model to score.
+    refit : bool, optional
+        Re-fit DAM on the training utterances with the model's settings
+        (:func:`dam_live.train.fit.fit_settings`). Default: True when *test*
+        is None (the split's training part), else False (score *model*).
+    lookahead : float, default DEFAULT_LOOKAHEAD
+        Seconds ahead a phoneme reaches the streaming evaluator.
+    progress : bool
+        tqdm progress bars on stderr.
+    log : callable, optional
+        Receives one line per step (for a CLI's stderr).
+
+    Returns
+    -------
+    dict
+        One key per model of :data:`MODEL_ORDER` (each as
+        :func:`score_predictions` returns, plus ``"ratio_to_dam"``), and
+        ``"ratios"``, ``"channels"``, ``"n_train_utterances"``,
+        ``"n_test_utterances"``, ``"lookahead"``, ``"split"``, ``"dam_model"``.
+
+    Raises
+    ------
+    TrainingError
+        Overlapping train and test data, no shared channels, too few utterances.
+    """
+    from .fit import fit_dam, fit_settings
+
+    say = log or (lambda line: None)
+    split = None
+    if test is None:
+        train, test = split_utterances(train, test_fraction=test_fraction)
+        split = {"rule": f"sha256('{SPLIT_SALT}:' + uid) < {test_fraction:g}", "test_fraction": test_fraction}
+        refit = True if refit is None else refit
+    else:
+        refit = False if refit is None else refit
+    train, test = list(train), list(test)
+    _check_disjoint(train, test)
+    test_ids = {u.uid for u in test}
+
+    from .fit import common_channels
+
+    available = set(common_channels(train)) & set(common_channels(test))
+    channels = tuple(c for c in model.channels if c in available)
+    if not channels:
+        raise TrainingError(
+            f"the data has none of the model's channels ({', '.join(model.channels[:6])}, ...)"
+        )
+    settings = fit_settings(model)
+    if refit:
+        say(f"fitting DAM on {len(train)} training utterances ({len(channels)} channels)")
+        dam = fit_dam(train, channels=list(channels), progress=progress, **settings).model
+        source = "re-fitted on the training utterances with the given model's settings"
+    else:
+        recorded = _model_training_uids(model)
+        if recorded is not None and recorded & test_ids:
+            raise TrainingError(
+                f"the model was trained on {len(recorded & test_ids)} of the test utterances: "
+                f"score it on held-out data (or let eval re-fit it)"
+            )
+        dam = model
+        source = "the given model" + (" (trained on none of the test utterances)" if recorded is not None else "")
+
+    say(f"fitting the baselines on {len(train)} training utterances")
+    baselines = fit_baselines(train, channels, min_frames=int(settings["min_frames"]), progress=progress)
+
+    say(f"scoring on {len(test)} test utterances")
+    targets = [u.select(channels).values for u in test]
+    predictors: dict[str, Callable[[Utterance], np.ndarray]] = {
+        "dam": lambda u: predict_offline(dam, u, channels),
+        "dam_stream": lambda u: predict_streaming(dam, u, channels, lookahead=lookahead),
+    }
+    for name, baseline in baselines.items():
+        predictors[name] = (lambda b: (lambda u: b.predict(u.select(b.channels))))(baseline)
+    report: dict[str, Any] = {}
+    for name in MODEL_ORDER:
+        report[name] = score_predictions([predictors[name](u) for u in test], targets, channels)
+    for name in MODEL_ORDER:
+        report[name]["ratio_to_dam"] = report["dam"]["rmse"] / report[name]["rmse"] if report[name]["rmse"] else None
+    report["ratios"] = {
+        "dam/cohen_massaro": report["dam"]["rmse"] / report["cohen_massaro"]["rmse"],
+        "dam/mmm": report["dam"]["rmse"] / report["mmm"]["rmse"],
+        "dam_stream/cohen_massaro": report["dam_stream"]["rmse"] / report["cohen_massaro"]["rmse"],
+        "dam_stream/mmm": report["dam_stream"]["rmse"] / report["mmm"]["rmse"],
+        "paper": dict(PAPER_RATIOS),
+    }
+    report["channels"] = list(channels)
+    report["n_train_utterances"] = len(train)
+    report["n_test_utterances"] = len(test)
+    report["n_test_frames"] = int(sum(len(u.times) for u in test))
+    report["lookahead"] = lookahead
+    report["split"] = split
+    report["dam_model"] = {
+        "source": source,
+        "order": dam.order,
+        "output_form": dam.output_form,
+        "per_channel_spans": dam.per_channel_sigma,
+        "separate_spans": dam.sigma_after is not None,
+        "lead": dam.lead,
+    }
+    report["baselines"] = {
+        "cohen_massaro": {"power": baselines["cohen_massaro"].power, **baselines["cohen_massaro"].info},
+        "mmm": dict(baselines["mmm"].info),
+    }
+    report["test_uids"] = sorted(test_ids)
+    # Kept for plotting; not part of the JSON.
+    report["_models"] = {"dam": dam, **baselines}
+    report["_test"] = test
+    return report
+
+
+def public_report(report: Mapping[str, Any]) -> dict[str, Any]:
+    """The report without its private (non-JSON) entries."""
+    return {k: v for k, v in report.items() if not k.startswith("_")}
+
+
+def format_report(report: Mapping[str, Any]) -> str:
+    """A readable table of a report from :func:`evaluate`."""
+    lines = [
+        f"held-out evaluation: {report['n_test_utterances']} test utterances "
+        f"({report['n_test_frames']} frames), {report['n_train_utterances']} training utterances, "
+        f"{len(report['channels'])} channels",
+        "",
+        f"{'model':<18}{'RMSE':>9}{'DAM / model':>13}",
+    ]
+    for name in MODEL_ORDER:
+        entry = report[name]
+        ratio = entry.get("ratio_to_dam")
+        lines.append(f"{_LABELS[name]:<18}{entry['rmse']:>9.4f}{'' if ratio is None else f'{ratio:>13.2f}'}")
+    r = report["ratios"]
+    lines += [
+        "",
+        f"DAM / Cohen-Massaro = {r['dam/cohen_massaro']:.2f}   (paper {PAPER_RATIOS['dam/cohen_massaro']:.2f})",
+        f"DAM / MMM           = {r['dam/mmm']:.2f}   (paper {PAPER_RATIOS['dam/mmm']:.2f})",
+        f"streaming DAM (lookahead {report['lookahead']:g} s) / Cohen-Massaro = {r['dam_stream/cohen_massaro']:.2f}, "
+        f"/ MMM = {r['dam_stream/mmm']:.2f}",
+        "",
+        "per channel: RMSE (correlation)",
+    ]
+    names = [n for n in MAIN_CHANNELS if n in report["dam"]["per_channel"]]
+    header = f"{'channel':<14}" + "".join(f"{_LABELS[m][:15]:>17}" for m in MODEL_ORDER)
+    lines.append(header)
+    for channel in names:
+        cells = []
+        for m in MODEL_ORDER:
+            entry = report[m]["per_channel"][channel]
+            corr = "  n/a" if entry["corr"] is None else f"{entry['corr']:5.2f}"
+            cells.append(f"{entry['rmse']:>10.4f} ({corr})")
+        lines.append(f"{channel:<14}" + "".join(f"{c:>17}" for c in cells))
+    lines += ["", f"DAM model: {report['dam_model']['source']}"]
+    if report.get("split"):
+        lines.append(f"split: test if {report['split']['rule']}")
+    return "\n".join(lines)
+
+
+def plot_utterance(report: Mapping[str, Any], path: str, *, uid: str | None = None) -> str:
+    """Draw one test utterance's recorded curves against every model's
+    (main channels, phone boundaries marked and labelled), as the paper's
+    Figure 3, into *path* (PNG). Returns the utterance id drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    test: list[Utterance] = report["_test"]
+    models = report["_models"]
+    channels = report["channels"]
+    if uid is None:
+        utterance = test[0]
+    else:
+        found = [u for u in test if u.uid == uid]
+        if not found:
+            raise TrainingError(f"utterance {uid!r} is not in the test set")
+        utterance = found[0]
+    lookahead = report["lookahead"]
+    curves = {
+        "dam": predict_offline(models["dam"], utterance, channels),
+        "dam_stream": predict_streaming(models["dam"], utterance, channels, lookahead=lookahead),
+    }
+    for name in ("cohen_massaro", "mmm", "static", "mean_pose"):
+        model = models[name]
+        curves[name] = model.predict(utterance.select(model.channels))
+    recorded = utterance.select(channels).values
+    index = {c: i for i, c in enumerate(channels)}
+    shown = [(n, [index[m] for m in ms]) for n, ms in MAIN_CHANNELS.items() if all(m in index for m in ms)]
+    figure, axes = plt.subplots(len(shown), 1, figsize=(11, 1.9 * len(shown) + 0.8), sharex=True, squeeze=False)
+    styles = {
+        "dam": ("tab:red", "-", 1.8), "dam_stream": ("tab:red", ":", 1.4),
+        "cohen_massaro": ("tab:blue", "-", 1.2), "mmm": ("tab:green", "-", 1.2),
+        "static": ("tab:gray", "--", 1.0), "mean_pose": ("tab:gray", ":", 1.0),
+    }
+    t = utterance.times
+    for axis, (name, columns) in zip(axes[:, 0], shown):
+        axis.plot(t, recorded[:, columns].mean(axis=1), color="black", lw=2.2, label="recorded")
+        for model_name in MODEL_ORDER:
+            colour, style, width = styles[model_name]
+            axis.plot(t, curves[model_name][:, columns].mean(axis=1), color=colour, ls=style, lw=width,
+                      label=_LABELS[model_name])
+        axis.set_ylabel(name, fontsize=8)
+        top = axis.get_ylim()[1]
+        for event in utterance.events:
+            axis.axvline(event.start, color="0.8", lw=0.6, zorder=0)
+        if axis is axes[0, 0]:
+            for event in utterance.events:
+                middle = 0.5 * (event.start + (event.end if event.end is not None else event.start))
+                axis.text(middle, top, event.phoneme, ha="center", va="bottom", fontsize=7)
+    axes[-1, 0].set_xlabel("time (s)")
+    axes[0, 0].legend(loc="upper right", fontsize=7, ncol=4)
+    figure.suptitle(f"{utterance.uid}: recorded vs synthesised (held-out utterance)", fontsize=10, y=0.995)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return utterance.uid

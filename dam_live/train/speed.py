@@ -1,0 +1,72 @@
+"""How fast DAM trains: the figure ``dam-live bench --train`` prints."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["default_data_path", "measure_training_speed"]
+
+
+def default_data_path() -> Path:
+    """``../shared/data/grid-s1`` beside the repository (where the shared GRID data lives)."""
+    return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "grid-s1"
+
+
+def measure_training_speed(
+    *, data: str | Path | None = None, quick: bool = False, channels: str = "mouth", **settings: Any
+) -> dict[str, Any]:
+    """Time loading a data set and fitting DAM on all of it (default settings).
+
+    Parameters
+    ----------
+    data : path, optional
+        Data folder; default :func:`default_data_path`.
+    quick : bool, default False
+        Use the first 100 utterances only.
+    channels : str, default "mouth"
+    **settings
+        Passed to :func:`dam_live.train.fit.fit_dam`.
+
+    Returns
+    -------
+    dict
+        ``{"skipped": reason}`` when the data is absent; else ``data``,
+        ``utterances``, ``frames``, ``channels``, ``classes``, ``rounds``,
+        ``load_seconds``, ``warm_up_seconds`` (numba cache load / compile,
+        on three utterances), ``fit_seconds``, ``total_seconds`` (load +
+        fit), ``frames_per_second`` (training frames over fit time),
+        ``train_rmse`` and ``threads`` (numba threads).
+    """
+    path = Path(data) if data is not None else default_data_path()
+    if not path.exists():
+        return {"skipped": f"no training data at {path}"}
+    import numba
+
+    from ..io.dataset import load_dataset
+    from .fit import fit_dam
+
+    started = time.perf_counter()
+    utterances, _ = load_dataset(path, limit=100 if quick else None)
+    loaded = time.perf_counter() - started
+    warm = time.perf_counter()
+    fit_dam(utterances[:3], channels=channels, max_rounds=1, dominance_iterations=1, min_frames=1)
+    warm_up = time.perf_counter() - warm
+    result = fit_dam(utterances, channels=channels, **settings)
+    info = result.info
+    return {
+        "data": str(path),
+        "utterances": info["n_utterances"],
+        "frames": info["n_frames"],
+        "channels": result.model.n_channels,
+        "classes": result.model.n_classes,
+        "rounds": result.rounds,
+        "load_seconds": round(loaded, 3),
+        "warm_up_seconds": round(warm_up, 3),
+        "fit_seconds": round(result.seconds, 3),
+        "total_seconds": round(loaded + result.seconds, 3),
+        "frames_per_second": round(info["n_frames"] / result.seconds, 1),
+        "train_rmse": round(result.train_rmse, 6),
+        "threads": numba.get_num_threads(),
+    }

@@ -1,0 +1,332 @@
+"""The training kernels against plain NumPy references and finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dam_live import kernels
+from dam_live.model import DamModel, default_fallbacks
+from dam_live.phonemes import PHONEMES
+from dam_live.reference import evaluate_reference
+from dam_live.timeline import Instances
+
+K, C, M = 4, 3, 3
+
+
+def _packed(rng, sizes=(6, 9, 1), step=0.02):
+    """Random utterances packed as the kernels take them."""
+    mus, durs, times, fo, io = [], [], [], [0], [0]
+    for n in sizes:
+        d = rng.uniform(0.03, 0.45, n)
+        ends = np.cumsum(d)
+        mus.append(ends - d / 2)
+        durs.append(d)
+        t = np.arange(0.0, ends[-1] + 0.1, step)
+        times.append(t)
+        fo.append(fo[-1] + t.size)
+        io.append(io[-1] + n)
+    mu, dur = np.concatenate(mus), np.concatenate(durs)
+    return dict(
+        times=np.concatenate(times), frame_offsets=np.array(fo), instance_offsets=np.array(io),
+        mu=mu, dur=dur, dspan=np.minimum(dur, 0.3), cls=rng.integers(0, K, mu.size).astype(np.int32),
+    )
+
+
+def _utterances(p):
+    for q in range(len(p["frame_offsets"]) - 1):
+        f = slice(p["frame_offsets"][q], p["frame_offsets"][q + 1])
+        j = slice(p["instance_offsets"][q], p["instance_offsets"][q + 1])
+        yield f, j
+
+
+def _model(coef, rest, before, after, *, normalised, truncation):
+    classes = PHONEMES[:K]
+    return DamModel(
+        channels=tuple(f"c{i}" for i in range(C)), classes=classes, order=coef.shape[1] - 1,
+        coefficients=coef, sigma=before, sigma_after=after, rest_pose=rest, truncation=truncation,
+        output_form="normalised" if normalised else "sum", epsilon=1e-4, duration_cap=0.3,
+        fallbacks=default_fallbacks(classes),
+    )
+
+
+def _dam_design(p, before, after, channel, *, normalised, truncation, order=M, epsilon=1e-4):
+    """Dense design matrix Phi (T, 1 + K (M+1)) for one channel's spans."""
+    phi = np.zeros((p["times"].size, 1 + K * (order + 1)))
+    phi[:, 0] = 1.0
+    for f, j in _utterances(p):
+        t = p["times"][f][:, None]
+        dt = t - p["mu"][j][None, :]
+        k = p["cls"][j]
+        span = np.where(dt <= 0, before[k, channel], after[k, channel]) * p["dspan"][j]
+        d = np.where(np.abs(dt) <= truncation * span, np.exp(-(dt**2) / (2 * span**2)), 0.0)
+        if normalised:
+            d = d / (epsilon + d.sum(axis=1, keepdims=True))
+        u = dt / p["dur"][j]
+        rows = np.arange(f.start, f.stop)
+        for a in range(k.size):
+            for m in range(order + 1):
+                phi[rows, 1 + k[a] * (order + 1) + m] += d[:, a] * u[:, a] ** m
+    return phi
+
+
+@pytest.mark.parametrize("normalised", [False, True])
+@pytest.mark.parametrize("per_channel", [False, True])
+def test_dam_gram_matches_dense_design(rng, normalised, per_channel):
+    p = _packed(rng)
+    before = rng.uniform(0.3, 1.2, (K, C))
+    after = rng.uniform(0.3, 1.2, (K, C))
+    if not per_channel:
+        before[:] = before[:, :1]
+        after[:] = after[:, :1]
+    y = rng.normal(0, 0.3, (p["times"].size, C))
+    gram, rhs = kernels.train_dam_gram(
+        p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
+        before, after, order=M, truncation=3.0, epsilon=1e-4, normalised=normalised, targets=y,
+        channel_shared=not per_channel,
+    )
+    assert gram.shape == ((C if per_channel else 1), 1 + K * (M + 1), 1 + K * (M + 1))
+    for c in range(C):
+        phi = _dam_design(p, before, after, c, normalised=normalised, truncation=3.0)
+        g = gram[c if per_channel else 0]
+        np.testing.assert_allclose(g, phi.T @ phi, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(rhs[:, c], phi.T @ y[:, c], rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("normalised", [False, True])
+def test_dam_loss_prediction_matches_reference_evaluator(rng, normalised):
+    p = _packed(rng)
+    coef = rng.normal(0, 0.3, (K, M + 1, C))
+    rest = rng.uniform(0, 0.2, C)
+    before, after = rng.uniform(0.3, 1.2, (K, C)), rng.uniform(0.3, 1.2, (K, C))
+    y = rng.normal(0, 0.3, (p["times"].size, C))
+    loss, pred, *_ = kernels.train_dam_loss(
+        p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
+        coef, before, after, rest, truncation=3.0, epsilon=1e-4, normalised=normalised, targets=y,
+    )
+    model = _model(coef, rest, before, after, normalised=normalised, truncation=3.0)
+    for f, j in _utterances(p):
+        n = j.stop - j.start
+        instances = Instances(p["cls"][j], p["mu"][j], p["dur"][j], p["dspan"][j], np.full(n, np.inf))
+        np.testing.assert_allclose(pred[f], evaluate_reference(model, instances, p["times"][f]), atol=1e-12)
+    assert loss == pytest.approx(float(np.sum((pred - y) ** 2)), rel=1e-12)
+
+
+@pytest.mark.parametrize("normalised", [False, True])
+def test_dam_loss_gradient_matches_finite_differences(rng, normalised):
+    p = _packed(rng)
+    coef = rng.normal(0, 0.3, (K, M + 1, C))
+    rest = rng.uniform(0, 0.2, C)
+    before, after = rng.uniform(0.3, 1.0, (K, C)), rng.uniform(0.3, 1.0, (K, C))
+    y = rng.normal(0, 0.3, (p["times"].size, C))
+    lead = 0.013
+
+    def loss(b, a, shift):
+        # truncation 30: the support edge (not differentiated) never moves in range
+        return kernels.train_dam_loss(
+            p["times"], p["frame_offsets"], p["cls"], p["mu"] - shift, p["dur"], p["dspan"],
+            p["instance_offsets"], coef, b, a, rest, truncation=30.0, epsilon=1e-4,
+            normalised=normalised, targets=y,
+        )
+
+    _, _, grad_before, grad_after, grad_lead = loss(before, after, lead)
+    h = 1e-6
+    for k, c in [(0, 0), (1, 2), (3, 1)]:
+        e = np.zeros((K, C))
+        e[k, c] = h
+        numeric_b = (loss(before * np.exp(e), after, lead)[0] - loss(before * np.exp(-e), after, lead)[0]) / (2 * h)
+        numeric_a = (loss(before, after * np.exp(e), lead)[0] - loss(before, after * np.exp(-e), lead)[0]) / (2 * h)
+        assert grad_before[k, c] == pytest.approx(numeric_b, rel=1e-5, abs=1e-6)
+        assert grad_after[k, c] == pytest.approx(numeric_a, rel=1e-5, abs=1e-6)
+    numeric_lead = (loss(before, after, lead + h)[0] - loss(before, after, lead - h)[0]) / (2 * h)
+    assert grad_lead == pytest.approx(numeric_lead, rel=1e-5, abs=1e-6)
+    assert abs(grad_lead) > 1e-3  # the check is not vacuous
+
+
+def _cm_reference(p, alpha, theta_back, theta_fwd, offset, target, power):
+    pred = np.zeros((p["times"].size, C))
+    for f, j in _utterances(p):
+        t = p["times"][f][:, None, None]
+        k = p["cls"][j]
+        tau = t - p["mu"][j][None, :, None] - offset[k][None]
+        theta = np.where(tau < 0, theta_back[k][None], theta_fwd[k][None])
+        d = alpha[k][None] * np.exp(-theta * np.abs(tau) ** power)
+        pred[f] = (d * target[k][None]).sum(axis=1) / d.sum(axis=1)
+    return pred
+
+
+@pytest.mark.parametrize("power", [1.0, 2.0])
+def test_cohen_massaro_loss_matches_reference_and_finite_differences(rng, power):
+    p = _packed(rng)
+    alpha = rng.uniform(0.5, 2, (K, C))
+    theta_back, theta_fwd = rng.uniform(5, 30, (K, C)), rng.uniform(5, 30, (K, C))
+    offset = rng.uniform(-0.03, 0.03, (K, C))
+    target = rng.normal(0, 0.5, (K, C))
+    y = rng.normal(0, 0.3, (p["times"].size, C))
+
+    def run(a, tb, tf, off):
+        return kernels.train_cm_loss(
+            p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"], a, tb, tf, off,
+            target, power=power, targets=y,
+        )
+
+    loss, pred, *grads = run(alpha, theta_back, theta_fwd, offset)
+    np.testing.assert_allclose(pred, _cm_reference(p, alpha, theta_back, theta_fwd, offset, target, power), atol=1e-12)
+    assert loss == pytest.approx(float(np.sum((pred - y) ** 2)), rel=1e-12)
+    h = 1e-6
+    params = [alpha, theta_back, theta_fwd, offset]
+    for which in range(4):
+        k, c = [(0, 0), (1, 1), (2, 2), (3, 0)][which]
+        e = np.zeros((K, C))
+        e[k, c] = h
+        up, down = list(params), list(params)
+        if which < 3:  # log-parameter
+            up[which], down[which] = params[which] * np.exp(e), params[which] * np.exp(-e)
+        else:
+            up[which], down[which] = params[which] + e, params[which] - e
+        numeric = (run(*up)[0] - run(*down)[0]) / (2 * h)
+        assert grads[which][k, c] == pytest.approx(numeric, rel=1e-5, abs=1e-7)
+
+
+def test_cohen_massaro_projected_solves_targets_and_keeps_gradients(rng):
+    p = _packed(rng)
+    alpha = rng.uniform(0.5, 2, (K, C))
+    theta_back, theta_fwd = rng.uniform(5, 30, (K, C)), rng.uniform(5, 30, (K, C))
+    offset = rng.uniform(-0.03, 0.03, (K, C))
+    y = rng.normal(0, 0.3, (p["times"].size, C))
+    ridge = 1e-3
+    loss, pred, target, *grads = kernels.train_cm_projected(
+        p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"], alpha, theta_back,
+        theta_fwd, offset, power=1.0, ridge=ridge, targets=y,
+    )
+    for c in range(C):  # targets: the dense ridge least-squares solution
+        phi = np.zeros((p["times"].size, K))
+        for k in range(K):
+            unit = np.zeros((K, C))
+            unit[k] = 1.0
+            phi[:, k] = _cm_reference(p, alpha, theta_back, theta_fwd, offset, unit, 1.0)[:, c]
+        expected = np.linalg.solve(phi.T @ phi + ridge * np.eye(K), phi.T @ y[:, c])
+        # weights below kernels._CM_WEIGHT_CUT (1e-7) are left out of the normal equations
+        np.testing.assert_allclose(target[:, c], expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(pred, _cm_reference(p, alpha, theta_back, theta_fwd, offset, target, 1.0), atol=1e-12)
+    assert loss == pytest.approx(float(np.sum((pred - y) ** 2) + ridge * np.sum(target**2)), rel=1e-10)
+    # Envelope theorem: the gradients are those of the plain loss at the solved targets.
+    _, _, *plain = kernels.train_cm_loss(
+        p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"], alpha, theta_back,
+        theta_fwd, offset, target, power=1.0, targets=y,
+    )
+    for got, want in zip(grads, plain):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_mmm_trajectory_matches_dense_solve_and_gradients(rng, order):
+    p = _packed(rng, sizes=(3, 5, 2), step=0.04)
+    T = p["times"].size
+    labels = rng.integers(0, K, T).astype(np.int32)
+    weights = rng.uniform(0.5, 1.5, T)
+    means = rng.normal(0, 0.5, (K, C))
+    precision = rng.uniform(1, 10, (K, C))
+    smoothing = rng.uniform(0.5, 5, C)
+    y = rng.normal(0, 0.3, (T, C))
+
+    def run(m, s):
+        return kernels.train_mmm_loss(
+            p["frame_offsets"], labels, weights, m, s, smoothing=smoothing, order=order, targets=y,
+        )
+
+    loss, pred, grad_means, grad_log_precision = run(means, precision)
+    for f, _ in _utterances(p):
+        n = f.stop - f.start
+        w = np.diff(np.eye(n), n=order, axis=0)
+        for c in range(C):
+            b = np.diag(weights[f] ** 2 * precision[labels[f], c])
+            expected = np.linalg.solve(b + smoothing[c] * w.T @ w, b @ means[labels[f], c])
+            np.testing.assert_allclose(pred[f, c], expected, atol=1e-10)
+    assert loss == pytest.approx(float(np.sum((pred - y) ** 2)), rel=1e-12)
+    h = 1e-6
+    for k, c in [(0, 0), (2, 1), (3, 2)]:
+        e = np.zeros((K, C))
+        e[k, c] = h
+        numeric_m = (run(means + e, precision)[0] - run(means - e, precision)[0]) / (2 * h)
+        numeric_s = (run(means, precision * np.exp(e))[0] - run(means, precision * np.exp(-e))[0]) / (2 * h)
+        assert grad_means[k, c] == pytest.approx(numeric_m, rel=1e-5, abs=1e-7)
+        assert grad_log_precision[k, c] == pytest.approx(numeric_s, rel=1e-5, abs=1e-7)
+
+
+def test_cholesky_solve_matches_numpy_and_rejects_indefinite(rng):
+    a = rng.normal(size=(7, 7))
+    a = a @ a.T + 0.1 * np.eye(7)
+    b = rng.normal(size=(7, 3))
+    np.testing.assert_allclose(kernels.cholesky_solve(a, b), np.linalg.solve(a, b), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(kernels.cholesky_solve(a, b[:, 0]), np.linalg.solve(a, b[:, 0]), rtol=1e-10)
+    with pytest.raises(ValueError, match="positive definite"):
+        kernels.cholesky_solve(-np.eye(3), np.ones(3))
+
+
+def test_packing_offsets_are_checked(rng):
+    p = _packed(rng)
+    bad = p["frame_offsets"].copy()
+    bad[-1] += 1
+    with pytest.raises(ValueError, match="frame_offsets"):
+        kernels.train_dam_gram(
+            p["times"], bad, p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
+            np.ones((K, C)), np.ones((K, C)), order=M, truncation=3.0, epsilon=1e-4, normalised=False,
+            targets=np.zeros((p["times"].size, C)), channel_shared=True,
+        )
+
+
+def test_parallel_kernels_agree_with_the_serial_path(rng, monkeypatch):
+    p = _packed(rng, sizes=(6, 9, 4, 7, 5, 8, 3, 6, 5, 4))
+    T = p["times"].size
+    coef = rng.normal(0, 0.3, (K, M + 1, C))
+    rest = rng.uniform(0, 0.2, C)
+    before, after = rng.uniform(0.3, 1.0, (K, C)), rng.uniform(0.3, 1.0, (K, C))
+    y = rng.normal(0, 0.3, (T, C))
+    alpha = rng.uniform(0.5, 2, (K, C))
+    theta = rng.uniform(5, 30, (K, C))
+    offset = rng.uniform(-0.03, 0.03, (K, C))
+    labels = rng.integers(0, K, T).astype(np.int32)
+
+    def run_all():
+        packed = (p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"])
+        gram = kernels.train_dam_gram(*packed, before, after, order=M, truncation=3.0, epsilon=1e-4,
+                                      normalised=True, targets=y, channel_shared=False)
+        loss = kernels.train_dam_loss(*packed, coef, before, after, rest, truncation=3.0, epsilon=1e-4,
+                                      normalised=False, targets=y)
+        cm = kernels.train_cm_loss(p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"],
+                                   alpha, theta, theta, offset, rest[None].repeat(K, 0), power=1.0, targets=y)
+        projected = kernels.train_cm_projected(p["times"], p["frame_offsets"], p["cls"], p["mu"],
+                                               p["instance_offsets"], alpha, theta, theta, offset, power=1.0,
+                                               ridge=1e-3, targets=y)
+        mmm = kernels.train_mmm_loss(p["frame_offsets"], labels, np.ones(T), alpha, theta, smoothing=2.0,
+                                     order=2, targets=y)
+        return [gram, loss, cm, projected, mmm]
+
+    serial = run_all()
+    monkeypatch.setattr(kernels, "_PARALLEL_MIN_WORK", 0)
+    parallel = run_all()
+    for a, b in zip(serial, parallel):
+        for x, z in zip(a, b):
+            np.testing.assert_allclose(x, z, rtol=1e-10, atol=1e-12)
+
+
+def test_cohen_massaro_projected_with_uneven_frame_times(rng):
+    """Uneven frames take the plain exp path (not the geometric recurrence)."""
+    p = _packed(rng)
+    p["times"] = p["times"] + rng.uniform(0, 0.005, p["times"].size)  # still increasing
+    alpha = rng.uniform(0.5, 2, (K, C))
+    theta_back, theta_fwd = rng.uniform(5, 30, (K, C)), rng.uniform(5, 30, (K, C))
+    offset = rng.uniform(-0.03, 0.03, (K, C))
+    y = rng.normal(0, 0.3, (p["times"].size, C))
+    loss, pred, target, *grads = kernels.train_cm_projected(
+        p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"], alpha, theta_back,
+        theta_fwd, offset, power=1.0, ridge=1e-3, targets=y,
+    )
+    np.testing.assert_allclose(pred, _cm_reference(p, alpha, theta_back, theta_fwd, offset, target, 1.0), atol=1e-12)
+    _, _, *plain = kernels.train_cm_loss(
+        p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"], alpha, theta_back,
+        theta_fwd, offset, target, power=1.0, targets=y,
+    )
+    for got, want in zip(grads, plain):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)

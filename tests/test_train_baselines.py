@@ -1,0 +1,167 @@
+"""The baselines fit data they generated; Cohen-Massaro is DAM with M = 0."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dam_live import kernels
+from dam_live.events import PhonemeEvent
+from dam_live.io.capture import Utterance
+from dam_live.model import DamModel, default_fallbacks
+from dam_live.synth import synthesize
+from dam_live.timeline import instances_from_events
+from dam_live.train.baselines import (
+    MMM,
+    CohenMassaro,
+    fit_cohen_massaro,
+    fit_mean_pose,
+    fit_mmm,
+    fit_static,
+    validation_split,
+)
+
+CLASSES = ("sil", "AA", "B", "S", "UW")
+CHANNELS = ("JawOpen", "MouthClose")
+K, C = len(CLASSES), len(CHANNELS)
+FALLBACKS = default_fallbacks(CLASSES)
+
+
+def _skeletons(rng, n, *, phones=10, fps=25.0):
+    """Utterances with events and times, values zero (to be generated)."""
+    out = []
+    for q in range(n):
+        events = [PhonemeEvent("sil", 0.0, 0.25)]
+        t = 0.25
+        for _ in range(phones):
+            duration = float(rng.uniform(0.06, 0.25))
+            events.append(PhonemeEvent(str(rng.choice(CLASSES[1:])), t, t + duration))
+            t += duration
+        events.append(PhonemeEvent("sil", t, t + 0.25))
+        times = np.arange(0.0, t + 0.25, 1.0 / fps)
+        out.append(Utterance(f"g{q:03d}", tuple(events), times, np.zeros((times.size, C)), CHANNELS))
+    return out
+
+
+def _generated(skeletons, model):
+    return [Utterance(u.uid, u.events, u.times, model.predict(u), CHANNELS) for u in skeletons]
+
+
+def _rmse(model, utterances):
+    return float(np.sqrt(np.mean(np.concatenate([model.predict(u) - u.values for u in utterances]) ** 2)))
+
+
+def test_cohen_massaro_fits_its_own_data(rng):
+    true = CohenMassaro(
+        CHANNELS, CLASSES, FALLBACKS,
+        alpha=rng.uniform(0.5, 2.0, (K, C)), theta_back=rng.uniform(8, 30, (K, C)),
+        theta_fwd=rng.uniform(8, 30, (K, C)), offset=rng.uniform(-0.03, 0.03, (K, C)),
+        target=rng.uniform(0.0, 0.6, (K, C)),
+    )
+    train = _generated(_skeletons(rng, 10), true)
+    test = _generated(_skeletons(rng, 3), true)
+    spread = float(np.std(np.concatenate([u.values for u in test])))
+    fitted = fit_cohen_massaro(train, channels=CHANNELS, classes=CLASSES, ridge=1e-8, max_iterations=400, tolerance=1e-9)
+    assert _rmse(fitted, test) < 0.02 * spread
+    assert fitted.info["train_rmse"] < 0.02 * spread
+    np.testing.assert_allclose(fitted.target, true.target, atol=0.05)
+
+
+def test_cohen_massaro_is_dam_with_order_zero():
+    """DAM, normalised, M = 0, symmetric Gaussian spans, no truncation == CM with
+    c = 2, alpha = 1, no offset, theta = 1 / (2 sigma^2 dspan^2) per instance and
+    targets rest + a_0 (models.md)."""
+    rng = np.random.default_rng(3)
+    dam = DamModel(
+        channels=CHANNELS, classes=CLASSES, order=0, coefficients=rng.normal(0, 0.3, (K, 1, C)),
+        sigma=rng.uniform(0.3, 1.0, K), output_form="normalised", truncation=50.0, epsilon=1e-12,
+        duration_cap=0.3, rest_pose=rng.uniform(0, 0.2, C), fallbacks=FALLBACKS,
+    )
+    (utterance,) = _skeletons(rng, 1, fps=100.0)
+    expected = synthesize(dam, utterance.events, utterance.times)
+    inst = instances_from_events(dam, utterance.events)
+    n = inst.mu.size  # every instance its own CM "class", so theta can follow its duration
+    theta = 1.0 / (2.0 * (dam.sigma[inst.cls] * inst.dspan) ** 2)
+    _, got, *_ = kernels.train_cm_loss(
+        utterance.times, [0, utterance.times.size], np.arange(n), inst.mu, [0, n],
+        np.ones((n, C)), np.repeat(theta[:, None], C, 1), np.repeat(theta[:, None], C, 1), np.zeros((n, C)),
+        dam.rest_pose + dam.coefficients[inst.cls, 0, :], power=2.0, targets=np.zeros((utterance.times.size, C)),
+        want_grad=False,
+    )
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+
+
+def test_mmm_fits_its_own_data_and_picks_its_smoothing(rng):
+    true = MMM(
+        CHANNELS, CLASSES, FALLBACKS, means=rng.uniform(0.0, 0.6, (K, C)),
+        precision=rng.uniform(20.0, 80.0, (K, C)), smoothing=np.array([100.0, 1000.0]), order=2,
+    )
+    train = _generated(_skeletons(rng, 16), true)
+    test = _generated(_skeletons(rng, 3), true)
+    spread = float(np.std(np.concatenate([u.values for u in test])))
+    fitted = fit_mmm(
+        train, channels=CHANNELS, classes=CLASSES, orders=(1, 2), weightings=("none",),
+        smoothing_grid=(10.0, 100.0, 1000.0, 10000.0), refine_iterations=200,
+    )
+    assert fitted.order == 2
+    # lambda is picked for the initial (frame-average) Gaussians; refining the
+    # precisions then absorbs any factor (only precision / lambda matters).
+    assert set(fitted.smoothing) <= {10.0, 100.0, 1000.0, 10000.0}
+    assert _rmse(fitted, test) < 0.01 * spread
+    assert fitted.info["validation_rmse_refined"] <= fitted.info["validation_rmse_before_refining"] + 1e-12
+
+
+def test_mmm_refinement_improves_on_raw_frame_statistics(rng):
+    """Data that is not MMM's own: the refined means beat the frame averages."""
+    dam = DamModel(
+        channels=CHANNELS, classes=CLASSES, order=2, coefficients=rng.normal(0, 0.2, (K, 3, C)),
+        sigma=rng.uniform(0.5, 1.2, K), rest_pose=np.full(C, 0.1), fallbacks=FALLBACKS,
+    )
+    train = [Utterance(u.uid, u.events, u.times, synthesize(dam, u.events, u.times), CHANNELS)
+             for u in _skeletons(rng, 12)]
+    fitted = fit_mmm(train, channels=CHANNELS, classes=CLASSES, orders=(2,), weightings=("none", "duration"),
+                     refine_iterations=60)
+    assert fitted.info["validation_rmse_refined"] < fitted.info["validation_rmse_before_refining"]
+
+
+def test_floors(rng):
+    skeletons = _skeletons(rng, 4)
+    utterances = [Utterance(u.uid, u.events, u.times, rng.uniform(0, 1, (u.times.size, C)), CHANNELS)
+                  for u in skeletons]
+    mean = fit_mean_pose(utterances, channels=CHANNELS)
+    np.testing.assert_allclose(mean.pose, np.concatenate([u.values for u in utterances]).mean(axis=0))
+    assert mean.predict(utterances[0]).shape == utterances[0].values.shape
+    static = fit_static(utterances, channels=CHANNELS, classes=CLASSES)
+    u = utterances[1]
+    predicted = static.predict(u)
+    # frames inside one phone all get that phoneme's training mean pose
+    aa = [i for i, t in enumerate(u.times) if any(e.phoneme == "AA" and e.start <= t < e.end for e in u.events)]
+    if aa:
+        np.testing.assert_allclose(predicted[aa], np.repeat(static.poses[CLASSES.index("AA")][None], len(aa), 0))
+    frames = np.concatenate([x.values for x in utterances])
+    labels = np.concatenate([
+        [CLASSES.index(next(e.phoneme for e in x.events if e.start <= t < e.end or e is x.events[-1]))
+         for t in x.times] for x in utterances
+    ])
+    for k in range(K):
+        if np.any(labels == k):
+            np.testing.assert_allclose(static.poses[k], frames[labels == k].mean(axis=0), atol=1e-12)
+
+
+def test_validation_split_is_deterministic_and_disjoint():
+    uids = [f"utt{i:04d}" for i in range(500)]
+    fit_a, val_a = validation_split(uids)
+    fit_b, val_b = validation_split(list(reversed(uids)))
+    assert set(fit_a) == set(fit_b) and set(val_a) == set(val_b)
+    assert not set(fit_a) & set(val_a) and set(fit_a) | set(val_a) == set(uids)
+    assert 0.15 < len(val_a) / len(uids) < 0.25
+    fit_c, val_c = validation_split(uids[:2])
+    assert len(fit_c) == 1 and len(val_c) == 1
+
+
+def test_baselines_reject_missing_channels(rng):
+    from dam_live.errors import TrainingError
+
+    utterances = _skeletons(rng, 2)
+    with pytest.raises(TrainingError, match="not in the data"):
+        fit_static(utterances, channels="JawOpen,MouthSmileLeft")

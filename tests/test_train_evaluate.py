@@ -1,0 +1,144 @@
+"""Held-out evaluation: the split, the scores, streaming scoring, the report."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dam_live.errors import TrainingError
+from dam_live.events import PhonemeEvent
+from dam_live.io.capture import Utterance
+from dam_live.model import DamModel, default_fallbacks
+from dam_live.synth import synthesize
+from dam_live.train.evaluate import (
+    DEFAULT_LOOKAHEAD,
+    MODEL_ORDER,
+    evaluate,
+    format_report,
+    hash_fraction,
+    plot_utterance,
+    predict_offline,
+    predict_streaming,
+    public_report,
+    score_predictions,
+    split_uids,
+)
+
+CLASSES = ("sil", "AA", "B", "S", "UW")
+CHANNELS = ("JawOpen", "MouthClose", "MouthPucker", "MouthSmileLeft", "MouthSmileRight")
+
+
+def _model(rng, **changes):
+    K, C = len(CLASSES), len(CHANNELS)
+    fields = dict(
+        channels=CHANNELS, classes=CLASSES, order=2, coefficients=rng.normal(0, 0.2, (K, 3, C)),
+        sigma=rng.uniform(0.4, 1.2, K), rest_pose=np.full(C, 0.05), fallbacks=default_fallbacks(CLASSES),
+        truncation=3.0, duration_cap=0.3,
+    )
+    fields.update(changes)
+    return DamModel(**fields)
+
+
+def _utterances(rng, model, n, *, noise=0.01, prefix="u"):
+    out = []
+    for q in range(n):
+        events = [PhonemeEvent("sil", 0.0, 0.3)]
+        t = 0.3
+        for _ in range(8):
+            d = float(rng.uniform(0.06, 0.2))
+            events.append(PhonemeEvent(str(rng.choice(CLASSES[1:])), t, t + d))
+            t += d
+        events.append(PhonemeEvent("sil", t, t + 0.3))
+        times = np.arange(0.0, t + 0.3, 0.04)
+        values = synthesize(model, events, times) + rng.normal(0, noise, (times.size, len(CHANNELS)))
+        out.append(Utterance(f"{prefix}{q:03d}", tuple(events), times, values, CHANNELS))
+    return out
+
+
+def test_split_is_deterministic_disjoint_and_per_id():
+    uids = [f"bb{i:04d}" for i in range(1000)]
+    train, test = split_uids(uids)
+    assert not set(train) & set(test) and set(train) | set(test) == set(uids)
+    assert 0.17 < len(test) / len(uids) < 0.23
+    # the same ids split the same way, whatever the order and whatever else is present
+    train2, test2 = split_uids(list(reversed(uids)) + ["extra1", "extra2"])
+    assert set(test) == set(test2) - {"extra1", "extra2"}
+    assert hash_fraction("bbaf3s") == hash_fraction("bbaf3s")
+    assert 0.0 <= hash_fraction("bbaf3s") < 1.0
+    assert split_uids(uids, test_fraction=0.1)[1] != test
+    with pytest.raises(TrainingError, match="between 0 and 1"):
+        split_uids(uids, test_fraction=1.5)
+    with pytest.raises(TrainingError, match="give more utterances"):
+        split_uids(["one"])
+
+
+def test_scores_are_rmse_per_frame_and_channel_with_paired_channels():
+    target = np.array([[0.0, 0.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.5, 1.0, 0.0]])
+    prediction = target + np.array([[0.1, -0.1, 0.0, 0.0, 0.0], [0.1, -0.1, 0.0, 0.2, -0.2]])
+    score = score_predictions([prediction[:1], prediction[1:]], [target[:1], target[1:]], CHANNELS)
+    assert score["rmse"] == pytest.approx(np.sqrt(np.mean((prediction - target) ** 2)))
+    assert score["per_channel"]["JawOpen"]["rmse"] == pytest.approx(0.1)
+    assert score["per_channel"]["JawOpen"]["corr"] == pytest.approx(1.0)
+    # MouthSmile is the average of Left and Right: the +0.2 / -0.2 errors cancel
+    assert score["per_channel"]["MouthSmile"]["rmse"] == pytest.approx(0.0, abs=1e-12)
+    assert "MouthFunnel" not in score["per_channel"]  # not in the data
+    assert score["per_channel"]["MouthClose"]["corr"] is None  # constant target
+
+
+def test_streaming_prediction_equals_offline_with_enough_lookahead(rng):
+    model = _model(rng)
+    (utterance,) = _utterances(rng, model, 1)
+    offline = predict_offline(model, utterance, CHANNELS)
+    early = predict_streaming(model, utterance, CHANNELS, lookahead=100.0)
+    np.testing.assert_allclose(early, offline, atol=1e-12)
+    live = predict_streaming(model, utterance, CHANNELS)  # DEFAULT_LOOKAHEAD < the model's reach
+    assert DEFAULT_LOOKAHEAD == 0.1
+    assert np.max(np.abs(live - offline)) > 1e-4
+    np.testing.assert_allclose(live[0], offline[0], atol=0.5)
+
+
+def test_evaluate_end_to_end_on_generated_data(rng, tmp_path):
+    truth = _model(rng)
+    utterances = _utterances(rng, truth, 30)
+    fit_settings = {"training": {"settings": {"order": 2, "max_rounds": 3, "min_frames": 5}}}
+    given = _model(rng, metadata=fit_settings)
+    report = evaluate(utterances, model=given)
+    for name in MODEL_ORDER:
+        assert report[name]["rmse"] > 0 and "JawOpen" in report[name]["per_channel"]
+    assert report["n_train_utterances"] + report["n_test_utterances"] == 30
+    assert report["ratios"]["paper"] == {"dam/cohen_massaro": 0.61, "dam/mmm": 0.66}
+    assert report["ratios"]["dam/mmm"] == pytest.approx(report["dam"]["rmse"] / report["mmm"]["rmse"])
+    assert report["channels"] == list(CHANNELS)
+    assert "re-fitted" in report["dam_model"]["source"]
+    # DAM re-fitted on data its own form generated: near the noise (0.01), below the floors
+    assert report["dam"]["rmse"] < 0.02
+    assert report["dam"]["rmse"] < report["static"]["rmse"] < report["mean_pose"]["rmse"]
+    public = public_report(report)
+    text = json.dumps(public)  # JSON-serialisable
+    assert set(MODEL_ORDER) <= set(json.loads(text))
+    assert not set(report["test_uids"]) & {u.uid for u in utterances if u.uid not in report["test_uids"]}
+    table = format_report(report)
+    assert "Cohen-Massaro" in table and "(paper 0.61)" in table and "MouthSmile" in table
+    png = tmp_path / "fig.png"
+    uid = plot_utterance(report, str(png))
+    assert uid in report["test_uids"]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_evaluate_refuses_overlapping_or_seen_test_data(rng):
+    truth = _model(rng)
+    train = _utterances(rng, truth, 6)
+    test = _utterances(rng, truth, 3, prefix="t")
+    with pytest.raises(TrainingError, match="both training and test"):
+        evaluate(train, train[:2] + test, model=truth)
+    seen = truth.replace(metadata={"training": {"utterances": [test[0].uid]}})
+    with pytest.raises(TrainingError, match="trained on 1 of the test"):
+        evaluate(train, test, model=seen)
+    other = DamModel(
+        channels=("EyeBlinkLeft",), classes=CLASSES, order=0, coefficients=np.zeros((len(CLASSES), 1, 1)),
+        sigma=np.ones(len(CLASSES)), fallbacks=default_fallbacks(CLASSES),
+    )
+    with pytest.raises(TrainingError, match="none of the model's channels"):
+        evaluate(train, test, model=other)

@@ -1,0 +1,198 @@
+"""DAM fitting: recovering known models from the data they generate."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dam_live.errors import TrainingError
+from dam_live.events import PhonemeEvent
+from dam_live.io.capture import Utterance
+from dam_live.model import DamModel, default_fallbacks, load_model
+from dam_live.synth import synthesize
+from dam_live.train.fit import (
+    FIT_DEFAULTS,
+    fit_dam,
+    fit_settings,
+    mean_durations,
+    pack_utterances,
+    round_significant,
+)
+
+CLASSES = ("sil", "AA", "B", "S", "UW")
+CHANNELS = ("JawOpen", "MouthClose", "MouthPucker")
+
+
+def _true_model(rng, *, form="sum", separate=False, per_channel=False, lead=0.0, order=2):
+    K, C = len(CLASSES), len(CHANNELS)
+    shape = (K, C) if per_channel else (K,)
+    return DamModel(
+        channels=CHANNELS, classes=CLASSES, order=order,
+        coefficients=rng.normal(0, 0.3, (K, order + 1, C)),
+        sigma=rng.uniform(0.4, 1.0, shape),
+        sigma_after=rng.uniform(0.4, 1.0, shape) if separate else None,
+        output_form=form, truncation=4.0, duration_cap=0.3, lead=lead,
+        rest_pose=rng.uniform(0, 0.2, C), fallbacks=default_fallbacks(CLASSES),
+    )
+
+
+def _utterances(rng, model, *, n=12, phones=12, fps=50.0):
+    out = []
+    for q in range(n):
+        events = [PhonemeEvent("sil", 0.0, 0.3)]
+        t = 0.3
+        for _ in range(phones):
+            duration = float(rng.uniform(0.05, 0.25))
+            events.append(PhonemeEvent(str(rng.choice(CLASSES[1:])), t, t + duration))
+            t += duration
+        events.append(PhonemeEvent("sil", t, t + 0.3))
+        times = np.arange(0.0, t + 0.3, 1.0 / fps)
+        out.append(Utterance(f"u{q:02d}", tuple(events), times, synthesize(model, events, times), CHANNELS))
+    return out
+
+
+def _fit(utterances, model, **settings):
+    base = dict(
+        order=model.order, output_form=model.output_form, ridge=1e-9, truncation=model.truncation,
+        duration_cap=model.duration_cap, min_frames=1, significant_digits=None,
+    )
+    base.update(settings)
+    return fit_dam(utterances, channels=list(CHANNELS), **base)
+
+
+def _by_class(true: DamModel, fitted: DamModel, array):
+    return np.asarray(array)[[true.classes.index(c) for c in fitted.classes]]
+
+
+def test_sum_form_recovers_spans_coefficients_and_rest(rng):
+    true = _true_model(rng)
+    result = _fit(_utterances(rng, true), true)
+    fitted = result.model
+    assert fitted.classes == CLASSES
+    np.testing.assert_allclose(fitted.sigma, _by_class(true, fitted, true.sigma), rtol=1e-4)
+    np.testing.assert_allclose(fitted.coefficients, _by_class(true, fitted, true.coefficients), atol=1e-5)
+    np.testing.assert_allclose(fitted.rest_pose, true.rest_pose, atol=1e-5)
+    assert result.train_rmse < 1e-5
+    assert result.converged
+    assert all(b <= a * (1 + 1e-9) for a, b in zip(result.history, result.history[1:]))  # E never rises
+
+
+def test_normalised_form_recovers_spans_and_outputs(rng):
+    true = _true_model(rng, form="normalised")
+    utterances = _utterances(rng, true)
+    fitted = _fit(utterances, true).model
+    np.testing.assert_allclose(fitted.sigma, _by_class(true, fitted, true.sigma), rtol=1e-3)
+    # rest and every a_0 trade off along a direction only epsilon breaks: compare their sum
+    np.testing.assert_allclose(
+        fitted.coefficients[:, 0] + fitted.rest_pose,
+        _by_class(true, fitted, true.coefficients)[:, 0] + true.rest_pose, atol=1e-3,
+    )
+    np.testing.assert_allclose(fitted.coefficients[:, 1:], _by_class(true, fitted, true.coefficients)[:, 1:], atol=1e-3)
+    for u in utterances[:3]:
+        np.testing.assert_allclose(synthesize(fitted, u.events, u.times), u.values, atol=1e-4)
+
+
+def test_separate_spans_and_lead_are_recovered(rng):
+    true = _true_model(rng, separate=True, lead=0.03)
+    fitted = _fit(_utterances(rng, true), true, separate_spans=True, learn_lead=True).model
+    assert fitted.lead == pytest.approx(0.03, abs=1e-4)
+    np.testing.assert_allclose(fitted.sigma, _by_class(true, fitted, true.sigma), rtol=1e-3)
+    np.testing.assert_allclose(fitted.sigma_after, _by_class(true, fitted, true.sigma_after), rtol=1e-3)
+
+
+def test_per_channel_spans_are_recovered(rng):
+    true = _true_model(rng, per_channel=True)
+    fitted = _fit(_utterances(rng, true, n=8), true, per_channel_spans=True).model
+    assert fitted.sigma.shape == (len(CLASSES), len(CHANNELS))
+    np.testing.assert_allclose(fitted.sigma, _by_class(true, fitted, true.sigma), rtol=1e-3)
+
+
+def test_alternating_method_also_descends_to_the_truth(rng):
+    true = _true_model(rng)
+    result = _fit(_utterances(rng, true, n=8), true, method="alternating", max_rounds=60)
+    np.testing.assert_allclose(result.model.sigma, _by_class(true, result.model, true.sigma), rtol=2e-2)
+    assert result.history[-1] < 0.01 * result.history[0]
+
+
+def test_classes_fallbacks_and_metadata_come_from_the_data(rng):
+    true = _true_model(rng)
+    utterances = _utterances(rng, true, n=6)
+    # The rarest phoneme is put just below min_frames: it gets no class and falls back.
+    counts = pack_utterances(utterances, CHANNELS).phoneme_frames()
+    from dam_live.phonemes import PHONEMES
+
+    frames = {p: int(counts[PHONEMES.index(p)]) for p in CLASSES}
+    rarest = min(frames, key=frames.get)
+    result = _fit(utterances, true, min_frames=frames[rarest] + 1)
+    model = result.model
+    assert rarest not in model.classes and rarest in model.fallbacks
+    assert set(model.classes) == {p for p in CLASSES if frames[p] > frames[rarest]}
+    assert result.info["fallback_reasons"][rarest].startswith(f"only {frames[rarest]} frames")
+    assert "ZH" in model.fallbacks and model.fallbacks["ZH"] in model.classes
+    assert "unseen" in result.info["fallback_reasons"]["ZH"]
+    training = model.metadata["training"]
+    assert training["n_utterances"] == 6
+    assert training["utterances"] == sorted(u.uid for u in utterances)
+    assert training["settings"]["order"] == true.order
+    assert training["train_rmse"] == pytest.approx(result.train_rmse, abs=1e-6)
+    assert set(model.mean_durations) >= {"sil", "AA"}
+    packed = pack_utterances(utterances, CHANNELS)
+    assert model.mean_durations["AA"] == pytest.approx(mean_durations(packed)["AA"])
+
+
+def test_fit_is_deterministic_and_round_trips_exactly(rng, tmp_path):
+    true = _true_model(rng)
+    utterances = _utterances(rng, true, n=5)
+    a = _fit(utterances, true, ridge=1e-3, significant_digits=7).model
+    b = _fit(utterances, true, ridge=1e-3, significant_digits=7).model
+    strip = lambda m: {k: v for k, v in m.to_dict().items() if k != "metadata"}  # noqa: E731
+    assert json.dumps(strip(a)) == json.dumps(strip(b))
+    path = tmp_path / "m.json"
+    a.save(path)
+    loaded = load_model(path)
+    for name in ("coefficients", "sigma", "rest_pose"):
+        assert np.array_equal(getattr(loaded, name), getattr(a, name))
+    assert loaded.lead == a.lead
+    # every saved number has at most 7 significant digits
+    assert np.array_equal(round_significant(a.coefficients, 7), a.coefficients)
+
+
+def test_fit_settings_reproduce_the_recorded_settings(rng):
+    true = _true_model(rng)
+    model = _fit(_utterances(rng, true, n=4), true, output_form="normalised", separate_spans=True).model
+    settings = fit_settings(model)
+    assert settings["output_form"] == "normalised" and settings["separate_spans"] is True
+    assert set(settings) == set(FIT_DEFAULTS)
+    from dam_live.train.handset import handset_model
+
+    hand_model = handset_model()
+    hand = fit_settings(hand_model)  # no training metadata: defaults with the model's own form
+    assert hand["order"] == hand_model.order and hand["output_form"] == hand_model.output_form
+    assert hand["ridge"] == FIT_DEFAULTS["ridge"]
+
+
+def test_round_significant():
+    values = np.array([0.123456789, -1234567.891, 3e-12, 0.0])
+    np.testing.assert_array_equal(round_significant(values, 3), [0.123, -1230000.0, 3e-12, 0.0])
+    np.testing.assert_array_equal(round_significant(values, None), values)
+
+
+def test_bad_input_raises_training_errors(rng):
+    true = _true_model(rng)
+    utterances = _utterances(rng, true, n=2)
+    with pytest.raises(TrainingError, match="no utterances"):
+        fit_dam([])
+    with pytest.raises(TrainingError, match="unknown fit setting"):
+        fit_dam(utterances, channels=list(CHANNELS), orderr=3)
+    with pytest.raises(TrainingError, match="output_form"):
+        fit_dam(utterances, channels=list(CHANNELS), output_form="mean")
+    with pytest.raises(TrainingError, match="not in the data"):
+        fit_dam(utterances, channels="JawOpen,EyeBlinkLeft")
+    bad = Utterance("bad", utterances[0].events, utterances[0].times,
+                    np.full_like(utterances[0].values, np.nan), CHANNELS)
+    with pytest.raises(TrainingError, match="NaN"):
+        fit_dam([bad], channels=list(CHANNELS))
+    with pytest.raises(TrainingError, match="min_frames|no phoneme"):
+        fit_dam(utterances, channels=list(CHANNELS), min_frames=10**9)
