@@ -175,6 +175,9 @@ def warm_up() -> None:
 # small dense Cholesky solver. Checked against NumPy references in
 # tests/test_kernels_train.py.
 #
+# They compile lazily on first use (no explicit signatures), so that
+# importing this module for streaming does not compile or load them.
+#
 # Many utterances are packed one after another: the frames of utterance q
 # are rows frame_offsets[q]:frame_offsets[q + 1] of times/targets, its
 # instances (sorted by centre) instance_offsets[q]:instance_offsets[q + 1];
@@ -186,34 +189,6 @@ def warm_up() -> None:
 
 from numba import prange  # noqa: E402
 
-_DAM_GRAM_SIGNATURE = (
-    "void(float64[::1], int64[::1], int32[::1], float64[::1], float64[::1], float64[::1], "
-    "int64[::1], float64[:, ::1], float64[:, ::1], int64, float64, float64, boolean, "
-    "float64[:, ::1], float64[:, :, ::1], float64[:, ::1], int64)"
-)
-_DAM_LOSS_SIGNATURE = (
-    "float64(float64[::1], int64[::1], int32[::1], float64[::1], float64[::1], float64[::1], "
-    "int64[::1], float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[::1], float64, "
-    "float64, boolean, boolean, float64[:, ::1], float64[:, ::1], float64[:, ::1], "
-    "float64[:, ::1], float64[::1], int64)"
-)
-_CM_LOSS_SIGNATURE = (
-    "float64(float64[::1], int64[::1], int32[::1], float64[::1], int64[::1], float64[:, ::1], "
-    "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64, "
-    "float64[:, ::1], float64[:, ::1], boolean, float64[:, ::1], float64[:, ::1], "
-    "float64[:, ::1], float64[:, ::1], int64)"
-)
-_CM_PROJECTED_SIGNATURE = (
-    "float64(float64[::1], int64[::1], int32[::1], float64[::1], int64[::1], float64[:, ::1], "
-    "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64, float64, float64[:, ::1], "
-    "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], "
-    "float64[:, ::1])"
-)
-_MMM_LOSS_SIGNATURE = (
-    "float64(int64[::1], int32[::1], float64[::1], float64[:, ::1], float64[:, ::1], float64[::1], "
-    "int64, float64[:, ::1], float64[:, ::1], boolean, float64[:, ::1], float64[:, ::1], int64)"
-)
-_CHOLESKY_SIGNATURE = "void(float64[:, ::1], float64[:, ::1])"
 
 
 @njit(cache=True)
@@ -272,7 +247,7 @@ def _window_reach(dspan, j0, j1, support):
     return reach * support.max()
 
 
-@njit(_CHOLESKY_SIGNATURE, cache=True)
+@njit(cache=True)
 def _cholesky_solve(a, b):
     """Solve a x = b in place for a symmetric positive definite a (n, n):
     a is overwritten by its Cholesky factor, b (n, r) by x. Raises
@@ -369,7 +344,7 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                         rhs[ca, g] += va * targets[i, g]
 
 
-@njit(_DAM_GRAM_SIGNATURE, cache=True, parallel=True)
+@njit(cache=True, parallel=True)
 def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
               order, truncation, epsilon, normalised, targets, gram, rhs, n_chunks):
     """Add the DAM animeme-step normal equations to gram and rhs.
@@ -499,7 +474,7 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
     return loss, lead
 
 
-@njit(_DAM_LOSS_SIGNATURE, cache=True, parallel=True)
+@njit(cache=True, parallel=True)
 def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
               span_after, rest, truncation, epsilon, normalised, want_lead, targets, pred, grad_before,
               grad_after, grad_lead, n_chunks):
@@ -587,7 +562,7 @@ def _cm_loss_chunk(q0, q1, times, frame_offsets, cls, mu, instance_offsets, alph
     return loss
 
 
-@njit(_CM_LOSS_SIGNATURE, cache=True, parallel=True)
+@njit(cache=True, parallel=True)
 def _cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
              target, power, targets, pred, want_grad, grad_alpha, grad_back, grad_fwd, grad_offset,
              n_chunks):
@@ -618,6 +593,65 @@ def _cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back,
     return loss
 
 
+@njit(cache=True)
+def _cm_dominances(q, c, times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd,
+                   offset, power, dom, expo, dexp, total):
+    """Dominances of utterance q in channel c into rows 0..T_q of the buffers:
+    dom (D), expo (theta |tau|**power), dexp (its derivative by the offset),
+    total (sum of D per frame)."""
+    j0, j1 = instance_offsets[q], instance_offsets[q + 1]
+    f0, f1 = frame_offsets[q], frame_offsets[q + 1]
+    # Evenly spaced frames and c = 1: along each side of a segment the
+    # dominance is a geometric sequence, one exp per side instead of per frame.
+    step = times[f0 + 1] - times[f0] if f1 - f0 > 1 else 0.0
+    even = power == 1.0 and step > 0.0
+    for i in range(f0 + 1, f1):
+        if abs(times[i] - times[i - 1] - step) > 1e-9 * step:
+            even = False
+    for a in range(j1 - j0):
+        k = cls[j0 + a]
+        centre = mu[j0 + a] + offset[k, c]
+        if even:
+            first = f0 + int(math.ceil((centre - times[f0]) / step))  # first frame with tau >= 0
+            first = min(max(first, f0), f1)
+            while first > f0 and times[first - 1] - centre >= 0.0:
+                first -= 1
+            while first < f1 and times[first] - centre < 0.0:
+                first += 1
+            if first < f1:
+                ratio = math.exp(-theta_fwd[k, c] * step)
+                e = math.exp(-theta_fwd[k, c] * (times[first] - centre))
+                for i in range(first, f1):
+                    dom[i - f0, a] = alpha[k, c] * e
+                    e *= ratio
+            if first > f0:
+                ratio = math.exp(-theta_back[k, c] * step)
+                e = math.exp(-theta_back[k, c] * (centre - times[first - 1]))
+                for i in range(first - 1, f0 - 1, -1):
+                    dom[i - f0, a] = alpha[k, c] * e
+                    e *= ratio
+        for i in range(f0, f1):
+            tau = times[i] - centre
+            theta = theta_back[k, c] if tau < 0.0 else theta_fwd[k, c]
+            x = abs(tau)
+            if power == 1.0:
+                e = theta * x
+                de = -theta if tau > 0.0 else (theta if tau < 0.0 else 0.0)
+            else:
+                xp = x**power
+                e = theta * xp
+                de = 0.0 if x == 0.0 else -theta * power * xp / tau
+            if not even:
+                dom[i - f0, a] = alpha[k, c] * math.exp(-e)
+            expo[i - f0, a] = e
+            dexp[i - f0, a] = de
+    for r in range(f1 - f0):
+        s = 1e-300
+        for a in range(j1 - j0):
+            s += dom[r, a]
+        total[r] = s
+
+
 #: Normalised Cohen-Massaro weights below this are left out of the targets'
 #: normal equations (exponential tails make every segment of an utterance
 #: "present" otherwise, at ~19^2 pairs per frame and channel).
@@ -630,80 +664,35 @@ def _cm_channel(c, times, frame_offsets, cls, mu, instance_offsets, alpha, theta
                 grad_offset):
     """One channel of :func:`_cm_projected`; writes only column c of the outputs."""
     n_classes = alpha.shape[0]
-    n_frames = times.shape[0]
     most = _max_instances(instance_offsets)
-    dom = np.empty((n_frames, most))
-    expo = np.empty((n_frames, most))  # theta |tau|**power
-    dexp = np.empty((n_frames, most))  # its derivative by the offset
-    total = np.empty(n_frames)
+    longest = 0
+    for q in range(frame_offsets.shape[0] - 1):
+        longest = max(longest, frame_offsets[q + 1] - frame_offsets[q])
+    dom = np.zeros((longest, most))
+    expo = np.zeros((longest, most))
+    dexp = np.zeros((longest, most))
+    total = np.zeros(longest)
     gram = np.zeros((n_classes, n_classes))
     rhs = np.zeros((n_classes, 1))
     vals = np.empty(most)
     ks = np.empty(most, np.int64)
-    for q in range(frame_offsets.shape[0] - 1):
+    n_utt = frame_offsets.shape[0] - 1
+    for q in range(n_utt):
+        _cm_dominances(q, c, times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back,
+                       theta_fwd, offset, power, dom, expo, dexp, total)
         j0, j1 = instance_offsets[q], instance_offsets[q + 1]
-        f0, f1 = frame_offsets[q], frame_offsets[q + 1]
-        # Evenly spaced frames and c = 1: along each side of a segment the
-        # dominance is a geometric sequence, one exp per side instead of per frame.
-        step = times[f0 + 1] - times[f0] if f1 - f0 > 1 else 0.0
-        even = power == 1.0 and step > 0.0
-        for i in range(f0 + 1, f1):
-            if abs(times[i] - times[i - 1] - step) > 1e-9 * step:
-                even = False
-        for a in range(j1 - j0):
-            k = cls[j0 + a]
-            centre = mu[j0 + a] + offset[k, c]
-            if even:
-                ratio_back = math.exp(-theta_back[k, c] * step)
-                ratio_fwd = math.exp(-theta_fwd[k, c] * step)
-                first = f0 + int(math.ceil((centre - times[f0]) / step))  # first frame with tau >= 0 (roughly)
-                first = min(max(first, f0), f1)
-                while first > f0 and times[first - 1] - centre >= 0.0:
-                    first -= 1
-                while first < f1 and times[first] - centre < 0.0:
-                    first += 1
-                if first < f1:
-                    e = math.exp(-theta_fwd[k, c] * (times[first] - centre))
-                    for i in range(first, f1):
-                        dom[i, a] = alpha[k, c] * e
-                        e *= ratio_fwd
-                if first > f0:
-                    e = math.exp(-theta_back[k, c] * (centre - times[first - 1]))
-                    for i in range(first - 1, f0 - 1, -1):
-                        dom[i, a] = alpha[k, c] * e
-                        e *= ratio_back
-            for i in range(f0, f1):
-                tau = times[i] - centre
-                theta = theta_back[k, c] if tau < 0.0 else theta_fwd[k, c]
-                x = abs(tau)
-                if power == 1.0:
-                    e = theta * x
-                    de = -theta if tau > 0.0 else (theta if tau < 0.0 else 0.0)
-                else:
-                    xp = x**power
-                    e = theta * xp
-                    de = 0.0 if x == 0.0 else -theta * power * xp / tau
-                if not even:
-                    dom[i, a] = alpha[k, c] * math.exp(-e)
-                expo[i, a] = e
-                dexp[i, a] = de
-        for i in range(f0, f1):
-            s = 1e-300
-            for a in range(j1 - j0):
-                s += dom[i, a]
-            total[i] = s
-        for i in range(f0, f1):
-            s = total[i]
+        f0 = frame_offsets[q]
+        for r in range(frame_offsets[q + 1] - f0):
             # Only the weights that matter enter the pairs (a few per frame).
             na = 0
             for a in range(j1 - j0):
-                v = dom[i, a] / s
+                v = dom[r, a] / total[r]
                 if v >= _CM_WEIGHT_CUT:
                     vals[na] = v
                     ks[na] = cls[j0 + a]
                     na += 1
             for a in range(na):
-                rhs[ks[a], 0] += vals[a] * targets[i, c]
+                rhs[ks[a], 0] += vals[a] * targets[f0 + r, c]
                 for b in range(na):
                     gram[ks[a], ks[b]] += vals[a] * vals[b]
     for k in range(n_classes):
@@ -713,31 +702,35 @@ def _cm_channel(c, times, frame_offsets, cls, mu, instance_offsets, alpha, theta
     for k in range(n_classes):
         target[k, c] = rhs[k, 0]
         loss += ridge * rhs[k, 0] * rhs[k, 0]
-    for q in range(frame_offsets.shape[0] - 1):
+    for q in range(n_utt):
+        _cm_dominances(q, c, times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back,
+                       theta_fwd, offset, power, dom, expo, dexp, total)
         j0, j1 = instance_offsets[q], instance_offsets[q + 1]
-        for i in range(frame_offsets[q], frame_offsets[q + 1]):
+        f0 = frame_offsets[q]
+        for r in range(frame_offsets[q + 1] - f0):
+            i = f0 + r
             numerator = 0.0
             for a in range(j1 - j0):
-                numerator += dom[i, a] * rhs[cls[j0 + a], 0]
-            f = numerator / total[i]
+                numerator += dom[r, a] * rhs[cls[j0 + a], 0]
+            f = numerator / total[r]
             pred[i, c] = f
-            r = f - targets[i, c]
-            loss += r * r
-            if r == 0.0:
+            res = f - targets[i, c]
+            loss += res * res
+            if res == 0.0:
                 continue
             for a in range(j1 - j0):
                 k = cls[j0 + a]
-                g = 2.0 * r * (rhs[k, 0] - f) / total[i] * dom[i, a]
+                g = 2.0 * res * (rhs[k, 0] - f) / total[r] * dom[r, a]
                 grad_alpha[k, c] += g
-                if dexp[i, a] > 0.0 or (dexp[i, a] == 0.0 and times[i] - mu[j0 + a] - offset[k, c] < 0.0):
-                    grad_back[k, c] -= g * expo[i, a]
+                if times[i] - mu[j0 + a] - offset[k, c] < 0.0:
+                    grad_back[k, c] -= g * expo[r, a]
                 else:
-                    grad_fwd[k, c] -= g * expo[i, a]
-                grad_offset[k, c] -= g * dexp[i, a]
+                    grad_fwd[k, c] -= g * expo[r, a]
+                grad_offset[k, c] -= g * dexp[r, a]
     return loss
 
 
-@njit(_CM_PROJECTED_SIGNATURE, cache=True, parallel=True)
+@njit(cache=True, parallel=True)
 def _cm_projected(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd,
                   offset, power, ridge, targets, pred, target, grad_alpha, grad_back, grad_fwd,
                   grad_offset):
@@ -852,7 +845,7 @@ def _mmm_loss_chunk(q0, q1, frame_offsets, labels, weights, means, precision, sm
     return loss
 
 
-@njit(_MMM_LOSS_SIGNATURE, cache=True, parallel=True)
+@njit(cache=True, parallel=True)
 def _mmm_loss(frame_offsets, labels, weights, means, precision, smoothing, order, targets, pred,
               want_grad, grad_means, grad_log_precision, n_chunks):
     """MMM trajectories (Ezzat et al. 2002), per utterance and channel:

@@ -6,6 +6,7 @@ import asyncio
 import json
 import socket
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -675,3 +676,40 @@ def test_osc_and_stdin_sources_feed_the_runner(model):
     assert runner.stats()["streams"]["main"]["events"] == 3
     assert runner.stats()["streams"]["side"]["events"] == 4
     assert jaw(out).max() > 0.3
+
+
+@pytest.mark.network
+def test_vmc_outputs_of_many_streams_are_encoded_together_and_a_broken_one_is_isolated(model):
+    from dam_live.wire.osc import decode_packet
+    from dam_live.wire.vmc import encode_blend_frame
+
+    class BrokenVmc(VmcOutput):
+        def send(self, stream, t, seq, values):
+            raise RuntimeError("boom")
+
+    receiver = UdpReceiver()
+    try:
+        good = [VmcOutput(port=receiver.port) for _ in range(3)]
+        broken = BrokenVmc(port=receiver.port)
+        collect = CollectingOutput()
+        specs = [StreamSpec(f"s{i}", model, outputs=[out, collect]) for i, out in enumerate(good)]
+        specs.append(StreamSpec("bad", model, outputs=[broken]))
+        runner = LiveRunner(specs, t0=0.0)
+        broken._senders.clear()  # its send_group fails before sending; then send() per stream fails too
+        for i in range(3):
+            runner.handle_text(batch(stream=f"s{i}"), now=0.0)
+        run_ticks(runner, 0, 20)
+        # 52 ARKit names: two bundles per frame, each stream from its own socket.
+        assert [o.stats()["sent"] for o in good] == [40, 40, 40] and broken.stats() == {}
+        for _ in range(100):  # loopback delivery is quick; bounded wait
+            if len(receiver.datagrams) >= 3 * 20 * 2:
+                break
+            time.sleep(0.02)
+        # Byte for byte what the per-frame encoder makes (loopback UDP may drop
+        # a datagram when the receiving thread falls behind: not asserted).
+        expected = {d for stream, _, _, values in collect.frames for d in encode_blend_frame(ARKIT_NAMES, values)}
+        assert len(receiver.datagrams) > 60 and set(receiver.datagrams) <= expected
+        assert runner.stats()["counters"]["output_errors"] == 20
+        assert any(m.address == "/VMC/Ext/Blend/Apply" for d in receiver.datagrams for m in decode_packet(d))
+    finally:
+        receiver.close()

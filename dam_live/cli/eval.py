@@ -20,8 +20,9 @@ is scored on those (they must share no utterance id with --train, nor with
 the model's own training data); DAM is the given model. Without --test,
 --train is split by a hash of each utterance id (--test-fraction, default
 0.2: an id is a test id when sha256("dam_live-split-v1:" + id) < 0.2), DAM is
-re-fitted on the training part with the model's settings, and all are scored
-on the rest. Streaming DAM gets each phoneme --lookahead seconds before it
+re-fitted on the training part with the model's settings (unless the model
+was trained on exactly that part, as 'dam-live train --holdout 0.2' does),
+and all are scored on the rest. Streaming DAM gets each phoneme --lookahead seconds before it
 starts, as a live source would. Fitting the baselines takes a few minutes on
 a full data set.
 

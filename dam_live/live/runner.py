@@ -9,7 +9,10 @@ Two layers, as in the rest of dam_live:
     socket: :meth:`LiveRunner.handle_text` takes a message and "now" and
     returns reply strings; :meth:`LiveRunner.step` takes "now" and returns
     the frames of the tick due then (or None); :meth:`LiveRunner.emit`
-    hands them to the outputs.
+    hands them to the outputs. Per tick the work is batched: one bank
+    evaluation per model, one retargeting product per rig, one JSON text
+    for all the streams of a WebSocket, one vectorised VMC encode for all
+    the streams with the same rig; only the datagrams go out one by one.
 
 :class:`LiveServer` (asyncio)
     Drives a runner on a :class:`~dam_live.live.clock.Clock` and owns the
@@ -604,7 +607,7 @@ class _Group(NamedTuple):
     rows: np.ndarray  # the streams' rows in the bank
     retargeter: Retargeter | None  # None: model channels
     blocks: list  # (output, positions in the group or None for all, stream names)
-    classes: list  # (output class with send_group, [(output, position, stream)], positions)
+    classes: list  # (output class with send_group, [(output, position, stream)], positions or None for all)
     sends: list  # (position in the group, stream name, output)
 
 
@@ -784,10 +787,11 @@ class LiveRunner:
                 names = tuple(items[j][1] for j in positions)
                 whole = positions == list(range(len(items)))
                 blocks.append((output, None if whole else np.array(positions, dtype=np.intp), names))
-            classes = [
-                (kind, entries, np.array([j for _, j, _ in entries], dtype=np.intp))
-                for kind, entries in by_class.items()
-            ]
+            classes = []
+            for kind, entries in by_class.items():
+                positions = [j for _, j, _ in entries]
+                whole = positions == list(range(len(items)))
+                classes.append((kind, entries, None if whole else np.array(positions, dtype=np.intp)))
             retargeter = items[0][2].retargeter
             self._groups.append(_Group(key[0], rows, retargeter, blocks, classes, sends))
         self._all_outputs = self.outputs()
@@ -866,7 +870,10 @@ class LiveRunner:
                     self._output_failed(output, error)
             for kind, entries, positions in group.classes:
                 try:
-                    kind.send_group(entries, times[positions], seq, values[positions])
+                    if positions is None:
+                        kind.send_group(entries, times, seq, values)
+                    else:
+                        kind.send_group(entries, times[positions], seq, values[positions])
                 except Exception:
                     # Nothing was sent: now stream by stream, so one bad
                     # output or frame does not silence the others.

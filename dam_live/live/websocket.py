@@ -13,9 +13,11 @@ Slow clients
     buffer (*write_limit*) and the kernel's socket buffer -- never a growing
     queue -- and does not delay anyone else; one that makes no progress
     for *stall_timeout* seconds is disconnected. Control messages (welcome,
-    channels, replies, errors) go through a short per-client queue sent
-    before the next frame; when it is full, messages are dropped and
-    counted.
+    channels, replies, errors, audio and audio_stop) go through a short
+    per-client queue sent before the next frame, in order and never
+    replaced; when it is full, messages are dropped and counted. Because
+    of the one-frame slot, a runner with several streams packs them into
+    one ``frames`` message per tick (see clients/PROTOCOL.md).
 
 Connecting
     ``ws://127.0.0.1:8765/?token=SECRET&format=binary``. With a *token*

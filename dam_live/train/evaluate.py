@@ -253,8 +253,9 @@ def evaluate(
         The DAM model to score.
     refit : bool, optional
         Re-fit DAM on the training utterances with the model's settings
-        (:func:`dam_live.train.fit.fit_settings`). Default: True when *test*
-        is None (the split's training part), else False (score *model*).
+        (:func:`dam_live.train.fit.fit_settings`). Default: when *test* is
+        None, re-fit unless the model's metadata lists exactly the split's
+        training utterances as its training data; with *test*, score *model*.
     lookahead : float, default DEFAULT_LOOKAHEAD
         Seconds ahead a phoneme reaches the streaming evaluator.
     progress : bool
@@ -279,10 +280,13 @@ def evaluate(
 
     say = log or (lambda line: None)
     split = None
+    recorded = _model_training_uids(model)
     if test is None:
         train, test = split_utterances(train, test_fraction=test_fraction)
         split = {"rule": f"sha256('{SPLIT_SALT}:' + uid) < {test_fraction:g}", "test_fraction": test_fraction}
-        refit = True if refit is None else refit
+        if refit is None:
+            # A model trained on exactly this split's training part needs no re-fit.
+            refit = recorded != {u.uid for u in train}
     else:
         refit = False if refit is None else refit
     train, test = list(train), list(test)
@@ -303,14 +307,18 @@ def evaluate(
         dam = fit_dam(train, channels=list(channels), progress=progress, **settings).model
         source = "re-fitted on the training utterances with the given model's settings"
     else:
-        recorded = _model_training_uids(model)
         if recorded is not None and recorded & test_ids:
             raise TrainingError(
                 f"the model was trained on {len(recorded & test_ids)} of the test utterances: "
                 f"score it on held-out data (or let eval re-fit it)"
             )
         dam = model
-        source = "the given model" + (" (trained on none of the test utterances)" if recorded is not None else "")
+        if recorded is not None and split is not None and recorded == {u.uid for u in train}:
+            source = "the given model (trained on exactly the training part of this split)"
+        elif recorded is not None:
+            source = "the given model (trained on none of the test utterances)"
+        else:
+            source = "the given model"
 
     say(f"fitting the baselines on {len(train)} training utterances")
     baselines = fit_baselines(train, channels, min_frames=int(settings["min_frames"]), progress=progress)

@@ -170,14 +170,6 @@ def _check_time_seq(t: float, seq: int) -> None:
         raise ProtocolError(f"frame seq must be a non-negative integer, got {seq!r}")
 
 
-def _values(names: Sequence[str], values: np.ndarray | Sequence[float]) -> np.ndarray:
-    array = np.asarray(values, dtype=np.float64)
-    if array.shape != (len(names),):
-        raise ProtocolError(f"{len(names)} channel names but values of shape {array.shape}")
-    check_finite(array, names)
-    return array
-
-
 def _power_of_ten(decimals: int) -> float:
     # The factor np.round uses (numpy's power_of_ten): exact up to 1e8, then
     # repeated multiplication, so rint(v * f) / f is exactly np.round(v, decimals).
@@ -303,6 +295,7 @@ class JsonFrameEncoder:
         self._seq_slots = np.flatnonzero(kinds == 0)
         self._time_slots = np.flatnonzero(kinds == 1)
         self._value_slots = np.flatnonzero(kinds == 2)
+        self._single = not several  # slots: t, seq, values
         take_array = np.array(take, dtype=np.intp)
         identity = take_array.size == self.size and np.array_equal(take_array, np.arange(self.size))
         self._take = None if identity else take_array
@@ -337,12 +330,18 @@ class JsonFrameEncoder:
             raise ProtocolError(f"{len(self.streams)} frame times expected, got {times!r}")
         if self._take is not None:
             array = array[self._take]
-        fill = np.empty(self._n_slots, dtype=object)
-        fill[self._value_slots] = self._value_texts(array)
-        fill[self._time_slots] = self._time_texts(time_list)
-        fill[self._seq_slots] = str(int(seq))
+        texts = self._value_texts(array)
         parts = self._parts.copy()  # the encoder stays reentrant
-        parts[1::2] = fill.tolist()
+        if self._single:
+            # One stream: the slots are t, seq, then the values, in order.
+            parts[1::2] = [*self._time_texts(time_list), str(int(seq)),
+                           *(texts.tolist() if isinstance(texts, np.ndarray) else texts)]
+        else:
+            fill = np.empty(self._n_slots, dtype=object)
+            fill[self._value_slots] = texts
+            fill[self._time_slots] = self._time_texts(time_list)
+            fill[self._seq_slots] = str(int(seq))
+            parts[1::2] = fill.tolist()
         return "".join(parts)
 
     def _value_texts(self, array: np.ndarray) -> np.ndarray | list[str]:
@@ -419,9 +418,8 @@ def encode_json_frame(
     function caches one per (stream, names, decimals).
     """
     _check_time_seq(t, seq)
-    array = _values(names, values)
     encoder = _cached_json_encoder(str(stream), tuple(names), int(decimals))
-    return encoder.encode(array, times=[float(t)], seq=int(seq))
+    return encoder.encode(values, times=[float(t)], seq=int(seq))  # checks shape and finiteness
 
 
 def _load_object(text: str | bytes, what: str) -> dict:
