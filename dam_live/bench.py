@@ -159,7 +159,7 @@ def bench_many_streams(
         for _ in range(ticks):
             kernels.evaluate_streams(
                 times, arr["count"], arr["cls"], arr["mu"], arr["dur"], arr["dspan"], arr["fade"], 0.15,
-                a["coef"], a["span_before"], a["span_after"], a["truncation"], a["epsilon"],
+                a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"], a["epsilon"],
                 a["reach"], a["normalised"], a["shared_span"], a["rest"], out,
             )
 

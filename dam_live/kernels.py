@@ -11,7 +11,8 @@ channels):
 
 - ``cls`` int32 (N,), ``mu``/``dur``/``dspan``/``fade`` float64 (N,),
   instances sorted by ``mu``;
-- ``coef`` float64 (K, M+1, C); ``span_before``/``span_after`` float64 (K, C);
+- ``coef`` float64 (K, M+1, C); ``span_before``/``span_after`` and the
+  dominance ``weight`` float64 (K, C);
 - ``truncation``, ``epsilon``, ``reach`` (= truncation * max span *
   duration cap, seconds) and ``fade_length`` scalars;
 - ``normalised``: output form; ``shared_span``: every channel of a class
@@ -33,13 +34,14 @@ __all__ = ["evaluate_block", "evaluate_streams", "warm_up"]
 
 _BLOCK_SIGNATURE = (
     "void(float64[::1], int32[::1], float64[::1], float64[::1], float64[::1], float64[::1], "
-    "float64, float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64, float64, float64, "
-    "boolean, boolean, float64[::1], float64[:, ::1])"
+    "float64, float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64, float64, "
+    "float64, boolean, boolean, float64[::1], float64[:, ::1])"
 )
 _STREAMS_SIGNATURE = (
     "void(float64[::1], int32[::1], int32[:, ::1], float64[:, ::1], float64[:, ::1], "
     "float64[:, ::1], float64[:, ::1], float64, float64[:, :, ::1], float64[:, ::1], "
-    "float64[:, ::1], float64, float64, float64, boolean, boolean, float64[::1], float64[:, ::1])"
+    "float64[:, ::1], float64[:, ::1], float64, float64, float64, boolean, boolean, float64[::1], "
+    "float64[:, ::1])"
 )
 
 
@@ -56,7 +58,7 @@ def _fade_weight(t, fade_start, fade_length):
 
 
 @njit(cache=True, inline="always")
-def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, truncation,
+def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, truncation,
                 shared_span, acc, numerator, denominator):
     """Add one instance's dominance-weighted animeme at time t."""
     dt = t - mu
@@ -75,10 +77,10 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, truncati
         for c in range(n_channels):
             acc[c] = acc[c] * u + coef[k, m, c]
     if shared_span:
-        d = math.exp(-(dt * dt) / (2.0 * span * span))
-        gd = g * d
+        e = math.exp(-(dt * dt) / (2.0 * span * span))
         for c in range(n_channels):
-            numerator[c] += gd * acc[c]
+            d = weight[k, c] * e
+            numerator[c] += g * d * acc[c]
             denominator[c] += d
     else:
         for c in range(n_channels):
@@ -87,7 +89,7 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, truncati
             else:
                 span = span_after[k, c] * dspan
             if abs(dt) <= truncation * span:
-                d = math.exp(-(dt * dt) / (2.0 * span * span))
+                d = weight[k, c] * math.exp(-(dt * dt) / (2.0 * span * span))
                 numerator[c] += g * d * acc[c]
                 denominator[c] += d
 
@@ -102,7 +104,7 @@ def _finish(rest, numerator, denominator, epsilon, normalised, out_row):
 
 
 @njit(_BLOCK_SIGNATURE, cache=True)
-def evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_before, span_after,
+def evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_before, span_after, weight,
                    truncation, epsilon, reach, normalised, shared_span, rest, out):
     """Frames at sorted *times* of one stream into out (T, C).
 
@@ -125,14 +127,14 @@ def evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_bef
         while j < n and mu[j] <= t + reach:
             g = _fade_weight(t, fade[j], fade_length)
             _accumulate(t, cls[j], mu[j], dur[j], dspan[j], g, coef, span_before, span_after,
-                        truncation, shared_span, acc, numerator, denominator)
+                        weight, truncation, shared_span, acc, numerator, denominator)
             j += 1
         _finish(rest, numerator, denominator, epsilon, normalised, out[i])
 
 
 @njit(_STREAMS_SIGNATURE, cache=True)
 def evaluate_streams(times, counts, cls, mu, dur, dspan, fade, fade_length, coef, span_before,
-                     span_after, truncation, epsilon, reach, normalised, shared_span, rest, out):
+                     span_after, weight, truncation, epsilon, reach, normalised, shared_span, rest, out):
     """One tick of many streams sharing one model: stream s at times[s] from
     its counts[s] instances (sorted by centre) in row s of the instance
     arrays, into out (S, C)."""
@@ -151,7 +153,7 @@ def evaluate_streams(times, counts, cls, mu, dur, dspan, fade, fade_length, coef
                 break  # sorted by centre: the rest are further ahead
             g = _fade_weight(t, fade[s, j], fade_length)
             _accumulate(t, cls[s, j], mu[s, j], dur[s, j], dspan[s, j], g, coef, span_before,
-                        span_after, truncation, shared_span, acc, numerator, denominator)
+                        span_after, weight, truncation, shared_span, acc, numerator, denominator)
         _finish(rest, numerator, denominator, epsilon, normalised, out[s])
 
 
@@ -162,11 +164,11 @@ def warm_up() -> None:
     coef = np.zeros((1, 1, 1))
     span = np.ones((1, 1))
     out = np.empty((1, 1))
-    evaluate_block(one, cls, one, one, one, one, 0.1, coef, span, span, 3.0, 1e-4, 1.0,
+    evaluate_block(one, cls, one, one, one, one, 0.1, coef, span, span, span, 3.0, 1e-4, 1.0,
                    False, True, np.zeros(1), out)
     evaluate_streams(one, np.ones(1, np.int32), cls.reshape(1, 1), one.reshape(1, 1),
                      one.reshape(1, 1), one.reshape(1, 1), one.reshape(1, 1), 0.1, coef, span,
-                     span, 3.0, 1e-4, 1.0, True, False, np.zeros(1), out)
+                     span, span, 3.0, 1e-4, 1.0, True, False, np.zeros(1), out)
 
 
 # ---------------------------------------------------------------------------
@@ -282,7 +284,7 @@ def _cholesky_solve(a, b):
 
 @njit(cache=True)
 def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before,
-                    span_after, order, truncation, epsilon, normalised, targets, gram, rhs, support):
+                    span_after, weight, order, truncation, epsilon, normalised, targets, gram, rhs, support):
     n_coef = order + 1
     n_channels = targets.shape[1]
     n_groups = gram.shape[0]
@@ -313,7 +315,7 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                         else:
                             span = span_after[k, g] * dspan[j]
                         if abs(dt) <= truncation * span:
-                            d = math.exp(-(dt * dt) / (2.0 * span * span))
+                            d = weight[k, g] * math.exp(-(dt * dt) / (2.0 * span * span))
                             dom[na] = d
                             uu[na] = dt / dur[j]
                             kk[na] = k
@@ -346,13 +348,13 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
 
 @njit(cache=True, parallel=True)
 def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
-              order, truncation, epsilon, normalised, targets, gram, rhs, n_chunks):
+              weight, order, truncation, epsilon, normalised, targets, gram, rhs, n_chunks):
     """Add the DAM animeme-step normal equations to gram and rhs.
 
     Column 0 of the design is the rest pose (an intercept of ones); column
     1 + k * (order + 1) + m holds sum_{j: k(j)=k} Dhat_j(t) u_j**m. gram has
-    shape (G, P, P): G = 1 when every channel shares the spans (column 0 of
-    span_before/after is used), else G = C and gram[c] uses channel c's
+    shape (G, P, P): G = 1 when every channel shares the spans and weights
+    (column 0 of span_before/after/weight is used), else G = C and gram[c] uses channel c's
     spans. rhs (P, C) += Phi_c^T y_c.
     """
     support = _class_support(span_before, span_after, truncation)
@@ -362,7 +364,7 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
     rhss = np.zeros((n_chunks,) + rhs.shape)
     for c in prange(n_chunks):
         _dam_gram_chunk(bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan,
-                        instance_offsets, span_before, span_after, order, truncation, epsilon,
+                        instance_offsets, span_before, span_after, weight, order, truncation, epsilon,
                         normalised, targets, grams[c], rhss[c], support)
     for c in range(n_chunks):
         gram += grams[c]
@@ -371,8 +373,8 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
 
 @njit(cache=True)
 def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
-                    span_before, span_after, rest, truncation, epsilon, normalised, want_lead, targets,
-                    pred, grad_before, grad_after, support):
+                    span_before, span_after, weight, rest, truncation, epsilon, normalised, want_lead,
+                    targets, pred, grad_before, grad_after, grad_weight, support):
     n_coef = coef.shape[1]
     n_channels = coef.shape[2]
     most = _max_instances(instance_offsets)
@@ -414,7 +416,7 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                             last_d = math.exp(-(dt * dt) / (2.0 * span * span))
                         else:
                             last_d = 0.0
-                    dom[na, c] = last_d
+                    dom[na, c] = weight[k, c] * last_d
                     ratio[na, c] = (dt * dt) / (span * span)
                     any_inside = any_inside or last_d > 0.0
                 if any_inside:
@@ -461,7 +463,9 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                         dwdd = (amp[a, c] - offset) * inv
                     else:
                         dwdd = amp[a, c]
-                    g = gw * dwdd * d * ratio[a, c]  # dD/dlog(sigma) = D dt^2 / span^2
+                    gd = gw * dwdd * d  # dD/dlog(weight) = D
+                    grad_weight[kk[a], c] += gd
+                    g = gd * ratio[a, c]  # dD/dlog(sigma) = D dt^2 / span^2
                     if dts[a] <= 0.0:
                         grad_before[kk[a], c] += g
                     else:
@@ -476,12 +480,13 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
 
 @njit(cache=True, parallel=True)
 def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
-              span_after, rest, truncation, epsilon, normalised, want_lead, targets, pred, grad_before,
-              grad_after, grad_lead, n_chunks):
+              span_after, weight, rest, truncation, epsilon, normalised, want_lead, targets, pred,
+              grad_before, grad_after, grad_weight, grad_lead, n_chunks):
     """Squared error of DAM against targets, its prediction and gradients.
 
     Returns sum (w - y)**2 and writes pred (T, C); adds dE/dlog(sigma) to
-    grad_before/grad_after (K, C) (the span used at dt <= 0 / dt > 0) and,
+    grad_before/grad_after (K, C) (the span used at dt <= 0 / dt > 0),
+    dE/dlog(weight) to grad_weight (K, C) and,
     when want_lead, dE/dlead to grad_lead[0] (lead shifts every centre
     earlier). The truncation edge is held fixed (its jump is not
     differentiated).
@@ -491,17 +496,19 @@ def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
     bounds = _chunks(n_utt, n_chunks)
     befores = np.zeros((n_chunks,) + grad_before.shape)
     afters = np.zeros((n_chunks,) + grad_after.shape)
+    weights = np.zeros((n_chunks,) + grad_weight.shape)
     losses = np.zeros(n_chunks)
     leads = np.zeros(n_chunks)
     for c in prange(n_chunks):
         losses[c], leads[c] = _dam_loss_chunk(
             bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan, instance_offsets,
-            coef, span_before, span_after, rest, truncation, epsilon, normalised, want_lead, targets,
-            pred, befores[c], afters[c], support)
+            coef, span_before, span_after, weight, rest, truncation, epsilon, normalised, want_lead,
+            targets, pred, befores[c], afters[c], weights[c], support)
     loss = 0.0
     for c in range(n_chunks):
         grad_before += befores[c]
         grad_after += afters[c]
+        grad_weight += weights[c]
         grad_lead[0] += leads[c]
         loss += losses[c]
     return loss
@@ -915,8 +922,9 @@ def cholesky_solve(a, b):
 
 
 def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
-                   *, order, truncation, epsilon, normalised, targets, channel_shared):
-    """Normal equations of the DAM animeme step (see :func:`_dam_gram`).
+                   *, order, truncation, epsilon, normalised, targets, channel_shared, weight=None):
+    """Normal equations of the DAM animeme step (see :func:`_dam_gram`);
+    *weight* (K, C) are the dominance weights (default ones).
 
     Returns
     -------
@@ -928,13 +936,14 @@ def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     mu = _f64(mu, 1)
     _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
     span_before, span_after = _f64(span_before, 2), _f64(span_after, 2)
+    weight = np.ones_like(span_before) if weight is None else _f64(weight, 2)
     n_params = 1 + span_before.shape[0] * (order + 1)
     groups = 1 if channel_shared else targets.shape[1]
     gram = np.zeros((groups, n_params, n_params))
     rhs = np.zeros((n_params, targets.shape[1]))
     args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets,
-            span_before, span_after, int(order), float(truncation), float(epsilon), bool(normalised),
-            targets, gram, rhs)
+            span_before, span_after, weight, int(order), float(truncation), float(epsilon),
+            bool(normalised), targets, gram, rhs)
     if _serial(*targets.shape):
         _dam_gram_chunk(0, frame_offsets.shape[0] - 1, *args,
                         _class_support(span_before, span_after, float(truncation)))
@@ -944,8 +953,10 @@ def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
 
 
 def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
-                   span_after, rest, *, truncation, epsilon, normalised, targets, want_lead=True):
-    """DAM squared error, prediction and gradients (see :func:`_dam_loss`).
+                   span_after, rest, *, truncation, epsilon, normalised, targets, want_lead=True,
+                   weight=None, want_weight=False):
+    """DAM squared error, prediction and gradients (see :func:`_dam_loss`);
+    *weight* (K, C) are the dominance weights (default ones).
 
     Returns
     -------
@@ -953,6 +964,8 @@ def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     pred : np.ndarray [shape=(T, C)]
     grad_before, grad_after : np.ndarray [shape=(K, C)], dE/dlog(sigma)
     grad_lead : float, dE/dlead (per second; 0 unless want_lead)
+    grad_weight : np.ndarray [shape=(K, C)], dE/dlog(weight); only returned,
+        as a sixth item, when want_weight
     """
     times, targets, coef = _f64(times, 1), _f64(targets, 2), _f64(coef, 3)
     frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
@@ -962,16 +975,20 @@ def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     grad_before = np.zeros((coef.shape[0], coef.shape[2]))
     grad_after = np.zeros_like(grad_before)
     span_before, span_after = _f64(span_before, 2), _f64(span_after, 2)
+    weight = np.ones_like(span_before) if weight is None else _f64(weight, 2)
+    grad_weight = np.zeros_like(grad_before)
     args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets, coef,
-            span_before, span_after, _f64(rest, 1), float(truncation), float(epsilon), bool(normalised),
-            bool(want_lead), targets, pred, grad_before, grad_after)
+            span_before, span_after, weight, _f64(rest, 1), float(truncation), float(epsilon),
+            bool(normalised), bool(want_lead), targets, pred, grad_before, grad_after, grad_weight)
     if _serial(*targets.shape):
         loss, lead = _dam_loss_chunk(0, frame_offsets.shape[0] - 1, *args,
                                      _class_support(span_before, span_after, float(truncation)))
-        return loss, pred, grad_before, grad_after, float(lead)
-    grad_lead = np.zeros(1)
-    loss = _dam_loss(*args, grad_lead, _n_chunks(frame_offsets.shape[0] - 1))
-    return loss, pred, grad_before, grad_after, float(grad_lead[0])
+    else:
+        grad_lead = np.zeros(1)
+        loss = _dam_loss(*args, grad_lead, _n_chunks(frame_offsets.shape[0] - 1))
+        lead = grad_lead[0]
+    result = (loss, pred, grad_before, grad_after, float(lead))
+    return result + (grad_weight,) if want_weight else result
 
 
 def train_cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
@@ -998,8 +1015,11 @@ def train_cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_
 
 
 def train_cm_projected(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd,
-                       offset, *, power, ridge, targets):
+                       offset, *, power, ridge, targets, channel=None):
     """The Cohen-Massaro projected objective (see :func:`_cm_projected`).
+
+    With *channel* = c only that channel is computed: the loss is channel
+    c's and only column c of the outputs is filled (channels are independent).
 
     Returns (loss, pred (T, C), target (K, C), grad_log_alpha,
     grad_log_theta_back, grad_log_theta_fwd, grad_offset), gradients (K, C).
@@ -1013,6 +1033,10 @@ def train_cm_projected(times, frame_offsets, cls, mu, instance_offsets, alpha, t
     grads = [np.zeros_like(alpha) for _ in range(4)]
     args = (times, frame_offsets, _i32(cls), mu, instance_offsets, alpha, _f64(theta_back, 2),
             _f64(theta_fwd, 2), _f64(offset, 2), float(power), float(ridge), targets, pred, target, *grads)
+    if channel is not None:
+        if not 0 <= channel < alpha.shape[1]:
+            raise ValueError(f"channel {channel!r} out of range")
+        return (_cm_channel(int(channel), *args), pred, target, *grads)
     if _serial(*targets.shape):
         loss = sum(_cm_channel(c, *args) for c in range(alpha.shape[1]))
     else:

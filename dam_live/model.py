@@ -11,6 +11,7 @@ A model file is JSON, human-readable and versioned. Format version 1::
       "coefficients": [[[...C], ...M+1], ...K],           # a[k][m][c]
       "sigma": [...K] or [[...C], ...K],                  # span of each class
       "sigma_after": null | same shape as sigma,          # carry-over span (optional)
+      "weight": absent | [...K] or [[...C], ...K],         # dominance weight (optional)
       "output_form": "sum" | "normalised",
       "truncation": 3.0,                                  # K_trunc, in spans
       "duration_cap": 0.3,                                # seconds
@@ -28,7 +29,7 @@ class k with start s, end e, duration d = e - s and centre mu = (s + e) / 2
 
     u      = (t - mu) / d                                  normalised time
     A(u)   = sum_m a[k, m, :] * u**m                       the animeme
-    D(t)   = exp(-(t - mu)**2 / (2 * (sigma[k] * dspan)**2)),  dspan = min(d, duration_cap)
+    D(t)   = weight[k] * exp(-(t - mu)**2 / (2 * (sigma[k] * dspan)**2)),  dspan = min(d, duration_cap)
     sum:        w(t) = rest + sum_j D_j(t) A_j(u_j)
     normalised: w(t) = rest + sum_j D_j(t) A_j(u_j) / (epsilon + sum_j D_j(t))
 
@@ -36,6 +37,10 @@ In the normalised form epsilon also anchors the output to the rest pose
 where the dominances thin out (before the first phoneme of an utterance,
 after the last); a tiny epsilon holds the nearest animeme until its
 truncation instead.
+
+``weight`` is the seed's "weighted Gaussian dominance": how strongly a class
+holds the mouth against its neighbours (1 when absent). It only matters in
+the normalised form; in the sum form it is the same as scaling the animeme.
 
 ``sigma_after`` (when given) is used for t > mu, ``sigma`` for t <= mu: the
 anticipation and carry-over spans. An instance only counts where
@@ -102,6 +107,8 @@ class DamModel:
         Span of each class as a multiple of the (capped) duration.
     sigma_after : np.ndarray or None, same shape as sigma
         Carry-over span; ``None`` means symmetric (= sigma).
+    weight : np.ndarray or None [shape=(K,) or (K, C), positive]
+        Dominance weight of each class; ``None`` means 1 everywhere.
     output_form : {"sum", "normalised"}
     truncation : float, spans beyond which an instance is ignored
     duration_cap : float, seconds, cap on the duration used for spans
@@ -125,6 +132,7 @@ class DamModel:
     lead: float = 0.0
     rest_pose: np.ndarray | None = None
     sigma_after: np.ndarray | None = None
+    weight: np.ndarray | None = None
     fallbacks: Mapping[str, str] = field(default_factory=dict)
     mean_durations: Mapping[str, float] = field(default_factory=dict)
     metadata: Mapping[str, Any] = field(default_factory=dict)
@@ -151,6 +159,13 @@ class DamModel:
         after_src = self.sigma if self.sigma_after is None else self.sigma_after
         after = after_src if after_src.ndim == 2 else np.repeat(after_src[:, None], self.n_channels, 1)
         return np.array(before, np.float64, order="C"), np.array(after, np.float64, order="C")  # writable copies
+
+    def weight_array(self) -> np.ndarray:
+        """Dominance weights [shape=(K, C)], float64 C-contiguous (ones when the model has none)."""
+        if self.weight is None:
+            return np.ones((self.n_classes, self.n_channels))
+        w = self.weight if self.weight.ndim == 2 else np.repeat(self.weight[:, None], self.n_channels, 1)
+        return np.array(w, np.float64, order="C")
 
     def max_span(self) -> float:
         """Largest sigma (before or after) over classes and channels."""
@@ -192,6 +207,9 @@ class DamModel:
             "coefficients": self.coefficients.tolist(),
             "sigma": self.sigma.tolist(),
             "sigma_after": None if self.sigma_after is None else self.sigma_after.tolist(),
+            # Absent rather than null when unused: files without weights stay
+            # readable by dam_live versions that predate the field.
+            **({} if self.weight is None else {"weight": self.weight.tolist()}),
             "output_form": self.output_form,
             "truncation": self.truncation,
             "duration_cap": self.duration_cap,
@@ -301,6 +319,11 @@ def _validate(model: DamModel) -> None:
     put("sigma", sigma)
     if model.sigma_after is not None:
         put("sigma_after", _array("sigma_after", model.sigma_after, sigma.shape, positive=True))
+    if model.weight is not None:
+        weight = _array("weight", model.weight, positive=True)
+        if weight.shape not in ((K,), (K, C)):
+            raise ModelError(f"weight: expected shape ({K},) or ({K}, {C}), got {weight.shape}")
+        put("weight", weight)
 
     if model.output_form not in OUTPUT_FORMS:
         raise ModelError(f"output_form: expected one of {OUTPUT_FORMS}, got {model.output_form!r}")

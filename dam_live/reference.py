@@ -51,7 +51,8 @@ def evaluate_reference(
     before, after = model.span_arrays()  # (K, C)
     span = np.where(dt <= 0, before[cls][None], after[cls][None]) * instances.dspan[None, :, None]
     inside = np.abs(dt) <= model.truncation * span
-    dominance = np.where(inside, np.exp(-(dt**2) / (2.0 * span**2)), 0.0)  # (T, N, C)
+    weight = model.weight_array()[cls][None]  # (1, N, C)
+    dominance = np.where(inside, weight * np.exp(-(dt**2) / (2.0 * span**2)), 0.0)  # (T, N, C)
     u = dt / instances.dur[None, :, None]
     coefficients = model.coefficients[cls]  # (N, M+1, C)
     powers = u[..., None] ** np.arange(model.order + 1)  # (T, N, 1, M+1)

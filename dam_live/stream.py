@@ -345,7 +345,7 @@ class StreamingEvaluator:
         s, a, n = self._slots, self._args, int(self._slots.count[0])
         kernels.evaluate_block(
             times, s.cls[:n], s.mu[:n], s.dur[:n], s.dspan[:n], s.fade[:n], self.fade_length,
-            a["coef"], a["span_before"], a["span_after"], a["truncation"], a["epsilon"],
+            a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"], a["epsilon"],
             a["reach"], a["normalised"], a["shared_span"], a["rest"], out,
         )
 
@@ -511,7 +511,7 @@ class StreamBank:
         a = self._args
         kernels.evaluate_streams(
             times, counts, arrays["cls"], arrays["mu"], arrays["dur"], arrays["dspan"], arrays["fade"],
-            self.streams[0].fade_length, a["coef"], a["span_before"], a["span_after"], a["truncation"],
+            self.streams[0].fade_length, a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"],
             a["epsilon"], a["reach"], a["normalised"], a["shared_span"], a["rest"], self._out,
         )
         return self._out

@@ -42,6 +42,7 @@ def model_kernel_args(model: DamModel) -> dict:
         "coef": np.array(model.coefficients, dtype=np.float64, order="C"),  # writable copy: numba signatures take mutable arrays
         "span_before": before,
         "span_after": after,
+        "weight": model.weight_array(),
         "truncation": float(model.truncation),
         "epsilon": float(model.epsilon),
         "reach": float(model.truncation * model.max_span() * model.duration_cap),
@@ -83,7 +84,7 @@ def evaluate_instances(
         times, np.ascontiguousarray(instances.cls, np.int32), np.ascontiguousarray(instances.mu),
         np.ascontiguousarray(instances.dur), np.ascontiguousarray(instances.dspan),
         np.ascontiguousarray(instances.fade), float(fade_length), a["coef"], a["span_before"],
-        a["span_after"], a["truncation"], a["epsilon"], a["reach"], a["normalised"],
+        a["span_after"], a["weight"], a["truncation"], a["epsilon"], a["reach"], a["normalised"],
         a["shared_span"], a["rest"], out,
     )
     return out

@@ -20,10 +20,12 @@ def random_model(
     asymmetric: bool = False,
     lead: float = 0.0,
     truncation: float = 3.0,
+    weighted: bool = False,
 ) -> DamModel:
+    """A random valid model; *weighted* adds dominance weights of the spans' shape."""
     classes = ["sil", *rng.choice(PHONEMES[1:], size=n_classes - 1, replace=False).tolist()]
     shape = (n_classes, n_channels) if per_channel else (n_classes,)
-    return DamModel(
+    model = DamModel(
         channels=tuple(f"ch{c}" for c in range(n_channels)),
         classes=tuple(classes),
         order=order,
@@ -39,6 +41,8 @@ def random_model(
         fallbacks=default_fallbacks(classes),
         mean_durations={"sil": 0.2, "AA": 0.1},
     )
+    # Drawn last, so unweighted models stay what they were for a given seed.
+    return model.replace(weight=np.exp(rng.normal(0.0, 1.0, shape))) if weighted else model
 
 
 def random_events(

@@ -33,7 +33,7 @@ def test_train_writes_a_mouth_model(grid_dir, tmp_path, capsys):
     assert "JawOpen" in model.channels and "MouthPucker" in model.channels
     assert all(c.startswith(("Jaw", "Mouth", "Cheek", "Tongue")) for c in model.channels)
     assert "EyeBlinkLeft" not in model.channels
-    assert model.order == 2 and model.output_form == "sum"
+    assert model.order == 2 and model.output_form == "normalised" and model.sigma_after is not None
     training = model.metadata["training"]
     assert training["n_utterances"] == len(GRID_IDS)
     assert training["utterances"] == sorted(GRID_IDS)

@@ -17,6 +17,8 @@ CASES = [
     dict(output_form="sum", asymmetric=True, lead=0.03),
     dict(output_form="sum", order=0),
     dict(output_form="normalised", order=5, truncation=4.0),
+    dict(output_form="normalised", weighted=True),
+    dict(output_form="normalised", per_channel=True, asymmetric=True, weighted=True),
 ]
 
 
@@ -46,7 +48,7 @@ def test_block_kernel_fades_like_reference(rng):
     )
 
 
-@pytest.mark.parametrize("case", CASES[:4])
+@pytest.mark.parametrize("case", CASES[:4] + CASES[-2:])
 def test_many_streams_kernel_equals_reference(rng, case):
     model = random_model(rng, n_channels=7, **case)
     n_streams, capacity = 9, 48
@@ -68,7 +70,7 @@ def test_many_streams_kernel_equals_reference(rng, case):
     out = np.empty_like(expected)
     kernels.evaluate_streams(
         times, counts, cls, arrays["mu"], arrays["dur"], arrays["dspan"], arrays["fade"], 0.1,
-        a["coef"], a["span_before"], a["span_after"], a["truncation"], a["epsilon"], a["reach"], a["normalised"],
+        a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"], a["epsilon"], a["reach"], a["normalised"],
         a["shared_span"], a["rest"], out,
     )
     np.testing.assert_allclose(out, expected, atol=1e-9)

@@ -143,6 +143,75 @@ def test_dam_loss_gradient_matches_finite_differences(rng, normalised):
     assert abs(grad_lead) > 1e-3  # the check is not vacuous
 
 
+def test_weighted_gram_matches_dense_design(rng):
+    p = _packed(rng)
+    before, after = rng.uniform(0.3, 1.2, (K, C)), rng.uniform(0.3, 1.2, (K, C))
+    weight = np.exp(rng.normal(0, 1, (K, C)))
+    y = rng.normal(0, 0.3, (p["times"].size, C))
+    gram, rhs = kernels.train_dam_gram(
+        p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
+        before, after, order=M, truncation=3.0, epsilon=1e-4, normalised=True, targets=y,
+        channel_shared=False, weight=weight,
+    )
+    for c in range(C):
+        # A weight scales each instance's dominance: the dense design with spans
+        # unchanged and every dominance multiplied by its class's weight.
+        phi = np.zeros((p["times"].size, 1 + K * (M + 1)))
+        phi[:, 0] = 1.0
+        for f, j in _utterances(p):
+            t = p["times"][f][:, None]
+            dt = t - p["mu"][j][None, :]
+            k = p["cls"][j]
+            span = np.where(dt <= 0, before[k, c], after[k, c]) * p["dspan"][j]
+            d = weight[k, c] * np.where(np.abs(dt) <= 3.0 * span, np.exp(-(dt**2) / (2 * span**2)), 0.0)
+            d = d / (1e-4 + d.sum(axis=1, keepdims=True))
+            u = dt / p["dur"][j]
+            rows = np.arange(f.start, f.stop)
+            for a in range(k.size):
+                for m in range(M + 1):
+                    phi[rows, 1 + k[a] * (M + 1) + m] += d[:, a] * u[:, a] ** m
+        np.testing.assert_allclose(gram[c], phi.T @ phi, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(rhs[:, c], phi.T @ y[:, c], rtol=1e-10, atol=1e-10)
+
+
+def test_weighted_loss_matches_reference_and_finite_differences(rng):
+    p = _packed(rng)
+    coef = rng.normal(0, 0.3, (K, M + 1, C))
+    rest = rng.uniform(0, 0.2, C)
+    before, after = rng.uniform(0.3, 1.0, (K, C)), rng.uniform(0.3, 1.0, (K, C))
+    weight = np.exp(rng.normal(0, 0.7, (K, C)))
+    y = rng.normal(0, 0.3, (p["times"].size, C))
+
+    def loss(w, truncation=30.0):
+        return kernels.train_dam_loss(
+            p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"],
+            p["instance_offsets"], coef, before, after, rest, truncation=truncation, epsilon=1e-4,
+            normalised=True, targets=y, weight=w, want_weight=True,
+        )
+
+    _, pred, *_ = loss(weight, truncation=3.0)
+    model = _model(coef, rest, before, after, normalised=True, truncation=3.0).replace(weight=weight)
+    for f, j in _utterances(p):
+        n = j.stop - j.start
+        instances = Instances(p["cls"][j], p["mu"][j], p["dur"][j], p["dspan"][j], np.full(n, np.inf))
+        np.testing.assert_allclose(pred[f], evaluate_reference(model, instances, p["times"][f]), atol=1e-12)
+    grad_weight = loss(weight)[5]
+    h = 1e-6
+    for k, c in [(0, 0), (1, 2), (3, 1), (2, 0)]:
+        e = np.zeros((K, C))
+        e[k, c] = h
+        numeric = (loss(weight * np.exp(e))[0] - loss(weight * np.exp(-e))[0]) / (2 * h)
+        assert grad_weight[k, c] == pytest.approx(numeric, rel=1e-5, abs=1e-7)
+    assert np.abs(grad_weight).max() > 1e-3  # the check is not vacuous
+    # Without want_weight the old five results come back, with ones as weights.
+    plain = kernels.train_dam_loss(
+        p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
+        coef, before, after, rest, truncation=3.0, epsilon=1e-4, normalised=True, targets=y,
+    )
+    ones = loss(np.ones((K, C)), truncation=3.0)
+    assert len(plain) == 5 and plain[0] == ones[0]
+
+
 def _cm_reference(p, alpha, theta_back, theta_fwd, offset, target, power):
     pred = np.zeros((p["times"].size, C))
     for f, j in _utterances(p):

@@ -23,6 +23,19 @@ def test_save_load_round_trip_is_exact(tmp_path, rng):
         assert loaded.to_json() == model.to_json()
 
 
+def test_dominance_weights_round_trip_and_default_to_ones(tmp_path, rng):
+    for per_channel in (False, True):
+        model = random_model(rng, output_form="normalised", per_channel=per_channel, weighted=True)
+        path = tmp_path / "w.json"
+        model.save(path)
+        loaded = load_model(path)
+        assert np.array_equal(loaded.weight, model.weight)
+        assert loaded.weight_array().shape == (model.n_classes, model.n_channels)
+    plain = random_model(rng)
+    assert plain.weight is None and "weight" not in plain.to_dict()  # old readers can load it
+    assert np.array_equal(plain.weight_array(), np.ones((plain.n_classes, plain.n_channels)))
+
+
 def test_default_model_is_embedded_and_complete():
     assert default_model_path().is_file()
     model = load_default_model()
@@ -59,6 +72,8 @@ def _bad(tmp_path, mutate):
         (lambda d: d.update(fallbacks={"ZH": "XX"}), "fallbacks"),
         (lambda d: d.update(order=-1), "order"),
         (lambda d: d.update(lead=3.0), "lead"),
+        (lambda d: d.update(weight=[0.0] * len(d["classes"])), "weight"),
+        (lambda d: d.update(weight=[1.0, 2.0]), "weight"),
         (lambda d: d.update(colour="red"), "colour"),
         (lambda d: d["coefficients"][0][0].__setitem__(0, None), "coefficients"),
     ],

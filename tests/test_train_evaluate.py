@@ -102,7 +102,9 @@ def test_streaming_prediction_equals_offline_with_enough_lookahead(rng):
 def test_evaluate_end_to_end_on_generated_data(rng, tmp_path):
     truth = _model(rng)
     utterances = _utterances(rng, truth, 30)
-    fit_settings = {"training": {"settings": {"order": 2, "max_rounds": 3, "min_frames": 5}}}
+    fit_settings = {"training": {"settings": {
+        "order": 2, "max_rounds": 3, "min_frames": 5, "output_form": "sum", "separate_spans": False,
+    }}}
     given = _model(rng, metadata=fit_settings)
     report = evaluate(utterances, model=given)
     for name in MODEL_ORDER:
@@ -142,3 +144,19 @@ def test_evaluate_refuses_overlapping_or_seen_test_data(rng):
     )
     with pytest.raises(TrainingError, match="none of the model's channels"):
         evaluate(train, test, model=other)
+
+
+def test_a_model_trained_on_the_split_training_part_is_scored_as_is(rng):
+    from dam_live.train.evaluate import split_utterances
+    from dam_live.train.fit import fit_dam
+
+    truth = _model(rng)
+    utterances = _utterances(rng, truth, 20)
+    train, _ = split_utterances(utterances)
+    model = fit_dam(train, channels=list(CHANNELS), order=1, max_rounds=2, min_frames=5).model
+    report = evaluate(utterances, model=model)
+    assert report["dam_model"]["source"] == "the given model (trained on exactly the training part of this split)"
+    assert report["dam"]["rmse"] == pytest.approx(
+        score_predictions([predict_offline(model, u, CHANNELS) for u in report["_test"]],
+                          [u.values for u in report["_test"]], CHANNELS)["rmse"]
+    )

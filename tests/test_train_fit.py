@@ -25,10 +25,10 @@ CLASSES = ("sil", "AA", "B", "S", "UW")
 CHANNELS = ("JawOpen", "MouthClose", "MouthPucker")
 
 
-def _true_model(rng, *, form="sum", separate=False, per_channel=False, lead=0.0, order=2):
+def _true_model(rng, *, form="sum", separate=False, per_channel=False, lead=0.0, order=2, weighted=False):
     K, C = len(CLASSES), len(CHANNELS)
     shape = (K, C) if per_channel else (K,)
-    return DamModel(
+    model = DamModel(
         channels=CHANNELS, classes=CLASSES, order=order,
         coefficients=rng.normal(0, 0.3, (K, order + 1, C)),
         sigma=rng.uniform(0.4, 1.0, shape),
@@ -36,6 +36,7 @@ def _true_model(rng, *, form="sum", separate=False, per_channel=False, lead=0.0,
         output_form=form, truncation=4.0, duration_cap=0.3, lead=lead,
         rest_pose=rng.uniform(0, 0.2, C), fallbacks=default_fallbacks(CLASSES),
     )
+    return model.replace(weight=np.exp(rng.normal(0, 0.8, K))) if weighted else model
 
 
 def _utterances(rng, model, *, n=12, phones=12, fps=50.0):
@@ -57,6 +58,7 @@ def _fit(utterances, model, **settings):
     base = dict(
         order=model.order, output_form=model.output_form, ridge=1e-9, truncation=model.truncation,
         duration_cap=model.duration_cap, min_frames=1, significant_digits=None,
+        separate_spans=model.sigma_after is not None,
     )
     base.update(settings)
     return fit_dam(utterances, channels=list(CHANNELS), **base)
@@ -107,6 +109,30 @@ def test_per_channel_spans_are_recovered(rng):
     fitted = _fit(_utterances(rng, true, n=8), true, per_channel_spans=True).model
     assert fitted.sigma.shape == (len(CLASSES), len(CHANNELS))
     np.testing.assert_allclose(fitted.sigma, _by_class(true, fitted, true.sigma), rtol=1e-3)
+
+
+def test_dominance_weights_are_recovered(rng):
+    true = _true_model(rng, form="normalised", weighted=True)
+    utterances = _utterances(rng, true)
+    result = _fit(utterances, true, learn_weights=True)
+    fitted = result.model
+    assert fitted.weight.shape == (len(CLASSES),)
+    # Normalised outputs do not change when every weight is scaled alike
+    # (up to epsilon): compare the weights relative to their geometric mean.
+    relative = lambda w: np.log(w) - np.log(w).mean()  # noqa: E731
+    np.testing.assert_allclose(relative(fitted.weight), relative(_by_class(true, fitted, true.weight)), atol=1e-2)
+    np.testing.assert_allclose(fitted.sigma, _by_class(true, fitted, true.sigma), rtol=1e-2)
+    for u in utterances[:3]:
+        np.testing.assert_allclose(synthesize(fitted, u.events, u.times), u.values, atol=1e-3)
+    # Without weights the same data is fitted worse: the weights carry information.
+    unweighted = _fit(utterances, true).model
+    assert unweighted.weight is None and result.train_rmse < 0.2 * unweighted.metadata["training"]["train_rmse"]
+
+
+def test_weights_need_the_normalised_form(rng):
+    true = _true_model(rng)
+    with pytest.raises(TrainingError, match="normalised"):
+        _fit(_utterances(rng, true, n=2), true, learn_weights=True)
 
 
 def test_alternating_method_also_descends_to_the_truth(rng):

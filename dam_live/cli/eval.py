@@ -23,8 +23,9 @@ the model's own training data); DAM is the given model. Without --test,
 re-fitted on the training part with the model's settings (unless the model
 was trained on exactly that part, as 'dam-live train --holdout 0.2' does),
 and all are scored on the rest. Streaming DAM gets each phoneme --lookahead seconds before it
-starts, as a live source would. Fitting the baselines takes a few minutes on
-a full data set.
+starts, as a live source would. Fitting the baselines takes about half an
+hour on the full GRID set (Cohen-Massaro's 30 channel searches); --baselines
+FILE keeps them for the next run.
 
 examples:
   dam-live eval --train ../shared/data/grid-s1
@@ -60,6 +61,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     parser.add_argument("--plot", metavar="PNG", help="draw one test utterance's curves against every model's")
     parser.add_argument("--plot-uid", metavar="ID", help="the utterance to draw (default: the first test one)")
+    parser.add_argument(
+        "--baselines", metavar="FILE.npz",
+        help="reuse the baselines fitted into FILE by an earlier run on the same training utterances "
+        "and channels, else fit them and save them there (Cohen-Massaro takes about half an hour "
+        "on the full GRID set)",
+    )
     parser.add_argument("--limit", type=int, metavar="N", help="load only the first N utterances of each set")
     parser.add_argument("--skip-bad", action="store_true", help="skip (and count) bad utterances instead of stopping")
     parser.add_argument("--no-progress", action="store_true", help="no progress messages")
@@ -92,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     log(f"loaded {len(train)} training{'' if test is None else f' and {len(test)} test'} utterances")
     report = evaluate(
         train, test, model=model, test_fraction=args.test_fraction, refit=args.refit,
-        lookahead=lookahead, log=log,
+        lookahead=lookahead, log=log, progress=not quiet, baselines_file=args.baselines,
     )
     if args.plot:
         uid = plot_utterance(report, args.plot, uid=args.plot_uid)

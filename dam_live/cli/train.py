@@ -31,8 +31,10 @@ examples:
 # registering the command does not import numpy (tests/test_cli_train.py
 # checks they agree).
 DEFAULTS = {
-    "order": 3, "output_form": "sum", "ridge": 1.0, "truncation": 3.0, "duration_cap": 0.3,
+    "order": 3, "output_form": "normalised", "ridge": 1.0, "truncation": 3.0, "duration_cap": 0.3,
     "lead": 0.0, "min_frames": 25, "max_rounds": 30, "tolerance": 1e-5, "significant_digits": 7,
+    "separate_spans": True, "per_channel_spans": False, "learn_lead": False,
+    "learn_weights": False, "per_channel_weights": False,
 }
 
 
@@ -54,7 +56,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--order", type=int, default=D["order"], help=f"polynomial order M (default: {D['order']})")
     parser.add_argument(
         "--form", choices=("sum", "normalised"), default=D["output_form"],
-        help=f"output form (default: {D['output_form']})",
+        help=f"output form (default: {D['output_form']}; the paper's words describe 'sum')",
     )
     parser.add_argument("--ridge", type=float, default=D["ridge"], help=f"ridge strength lambda (default: {D['ridge']:g})")
     parser.add_argument(
@@ -66,10 +68,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"cap on the duration used for spans (default: {D['duration_cap']:g})",
     )
     parser.add_argument(
-        "--per-channel-spans", action="store_true", help="fit one span per class and channel (sigma (K, C))"
+        "--per-channel-spans", action="store_true",
+        help="fit one span per class and channel (sigma (K, C); about ten times the fit time)",
+    )
+    spans = parser.add_mutually_exclusive_group()
+    spans.add_argument(
+        "--separate-spans", dest="separate_spans", action="store_true", default=D["separate_spans"],
+        help="fit carry-over spans apart from anticipation spans (sigma_after; the default)",
+    )
+    spans.add_argument(
+        "--symmetric-spans", dest="separate_spans", action="store_false",
+        help="one span for both sides, as in the paper",
     )
     parser.add_argument(
-        "--separate-spans", action="store_true", help="fit carry-over spans apart from anticipation (sigma_after)"
+        "--weights", choices=("none", "class", "channel"), default="none",
+        help="fit dominance weights (the seed's 'weighted Gaussian dominance'): one per class, or one "
+        "per class and channel (about ten times the fit time); normalised form only (default: none)",
     )
     parser.add_argument("--learn-lead", action="store_true", help="fit the lead time (seconds the mouth leads the audio)")
     parser.add_argument("--lead", type=float, default=D["lead"], metavar="SECONDS", help="lead time, or its start value")
@@ -139,6 +153,8 @@ def run(args: argparse.Namespace) -> int:
         per_channel_spans=args.per_channel_spans,
         separate_spans=args.separate_spans,
         learn_lead=args.learn_lead,
+        learn_weights=args.weights == "class",
+        per_channel_weights=args.weights == "channel",
         lead=args.lead,
         min_frames=args.min_frames,
         max_rounds=args.max_rounds,
@@ -160,7 +176,8 @@ def run(args: argparse.Namespace) -> int:
         ), file=err)
     print(
         f"dam-live train: train RMSE {result.train_rmse:.5f} after {result.rounds} rounds"
-        f"{'' if result.converged else ' (not converged)'}; load {loaded:.1f} s, fit {result.seconds:.1f} s",
+        f"{'' if result.converged else ' (stopped: ' + info['stop_reason'] + ')'}; "
+        f"load {loaded:.1f} s, fit {result.seconds:.1f} s",
         file=err,
     )
     print(f"dam-live train: wrote {args.out}", file=err)

@@ -50,6 +50,8 @@ __all__ = [
     "fit_static",
     "fit_mean_pose",
     "validation_split",
+    "save_baselines",
+    "load_baselines",
 ]
 
 #: Reference duration of the MMM duration weighting (seconds).
@@ -172,7 +174,8 @@ def fit_cohen_massaro(
     alpha_bounds: tuple[float, float] = (1e-2, 1e2),
     theta_bounds: tuple[float, float] = (0.5, 500.0),
     offset_bounds: tuple[float, float] = (-0.1, 0.1),
-    max_iterations: int = 300,
+    max_iterations: int = 500,
+    max_shared_iterations: int = 100,
     tolerance: float = 1e-5,
     progress: bool = False,
 ) -> CohenMassaro:
@@ -187,9 +190,10 @@ def fit_cohen_massaro(
     power : float, default 1.0, the exponent c (fixed).
     ridge : float, default 1e-4, ridge on the targets (keeps rare classes sane).
     alpha_bounds, theta_bounds (1/s), offset_bounds (s) : search bounds.
-    max_iterations : int, default 300, L-BFGS-B iterations at most, in
-        each of the two stages (class dominances shared by all channels, then
-        per channel).
+    max_shared_iterations : int, default 100, L-BFGS-B iterations at most of
+        the first stage (class dominances shared by all channels: a start).
+    max_iterations : int, default 500, L-BFGS-B iterations at most of each
+        channel's own search (the channels are independent).
     tolerance : float, default 1e-5, stop when an iteration lowers the error
         by less than this fraction (DAM's rule).
 
@@ -205,16 +209,11 @@ def fit_cohen_massaro(
     K, C = len(setup.classes), len(p.channels)
     durations = np.bincount(cls, weights=p.dur, minlength=K) / np.maximum(np.bincount(cls, minlength=K), 1)
     theta0 = np.clip(2.0 * math.log(2.0) / np.maximum(durations, 1e-3), *theta_bounds)
-    # Stage 1 shares each class's dominance across channels (4 K numbers), stage 2
-    # frees them per channel (4 K C) from there: a good start for the big search.
+    # Stage 1 shares each class's dominance across channels (4 K numbers); stage 2
+    # frees them per channel from there, one channel at a time.
     start = np.concatenate([np.zeros(K), np.log(theta0), np.log(theta0), np.zeros(K)])
     shared_bounds = (
         [tuple(np.log(alpha_bounds))] * K + [tuple(np.log(theta_bounds))] * (2 * K) + [tuple(offset_bounds)] * K
-    )
-    bounds = (
-        [tuple(np.log(alpha_bounds))] * (K * C)
-        + [tuple(np.log(theta_bounds))] * (2 * K * C)
-        + [tuple(offset_bounds)] * (K * C)
     )
 
     def unpack(z: np.ndarray):
@@ -225,7 +224,7 @@ def fit_cohen_massaro(
         return np.repeat(z.reshape(4, K, 1), C, axis=2).ravel()
 
     history: list[float] = []
-    bar = _bar(2 * max_iterations, progress, "Cohen-Massaro")
+    bar = _bar(max_shared_iterations + C * max_iterations, progress, "Cohen-Massaro")
 
     def projected(z: np.ndarray):
         alpha, tb, tf, off = unpack(z)
@@ -260,9 +259,26 @@ def fit_cohen_massaro(
         )
         return np.clip(result.x, [b[0] for b in search_bounds], [b[1] for b in search_bounds])
 
+    def channel_objective(c: int, base: np.ndarray):
+        # Channels are independent: search each one's 4 K numbers alone.
+        def function(zc: np.ndarray):
+            z = base.copy()
+            z[:, :, c] = zc.reshape(4, K)
+            alpha, tb, tf, off = unpack(z.ravel())
+            loss, _, _, ga, gb, gf, go = kernels.train_cm_projected(
+                p.times, p.frame_offsets, cls, p.centre, p.instance_offsets, alpha, tb, tf, off,
+                power=power, ridge=ridge, targets=p.targets, channel=c,
+            )
+            return loss, np.stack([ga[:, c], gb[:, c], gf[:, c], go[:, c]]).ravel()
+
+        return function
+
     try:
-        shared = search(shared_objective, start, shared_bounds, max_iterations)
-        x = search(objective, broadcast(shared), bounds, max_iterations)
+        shared = search(shared_objective, start, shared_bounds, max_shared_iterations)
+        x = broadcast(shared).reshape(4, K, C)
+        for c in range(C):
+            x[:, :, c] = search(channel_objective(c, x), x[:, :, c].ravel(), shared_bounds, max_iterations).reshape(4, K)
+        x = x.ravel()
     finally:
         bar.close()
     alpha, tb, tf, off = unpack(x)
@@ -540,3 +556,82 @@ def _bar(total: int, enabled: bool, desc: str) -> Any:
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, file=sys.stderr, leave=False)
+
+
+# ---------------------------------------------------------------------------
+# Saving fitted baselines (Cohen-Massaro takes minutes to fit on GRID, so
+# `dam-live eval --baselines FILE` and `dam-live preview --compare` reuse them)
+
+#: Version of the baselines file layout.
+BASELINES_FORMAT = 1
+
+_ARRAYS = {
+    "cohen_massaro": ("alpha", "theta_back", "theta_fwd", "offset", "target"),
+    "mmm": ("means", "precision", "smoothing"),
+    "static": ("poses",),
+    "mean_pose": ("pose",),
+}
+_TYPES = {"cohen_massaro": CohenMassaro, "mmm": MMM, "static": StaticPoses, "mean_pose": MeanPose}
+
+
+def save_baselines(path: Any, baselines: Mapping[str, Any], *, train_uids: Sequence[str]) -> None:
+    """Write fitted baselines (any of cohen_massaro, mmm, static, mean_pose)
+    to one ``.npz`` file, with the training utterance ids they were fitted on."""
+    import json
+
+    arrays: dict[str, np.ndarray] = {}
+    header: dict[str, Any] = {"format": BASELINES_FORMAT, "train_uids": sorted(train_uids), "models": {}}
+    for name, model in baselines.items():
+        if name not in _ARRAYS:
+            raise TrainingError(f"cannot save baseline {name!r}: known are {', '.join(_ARRAYS)}")
+        entry: dict[str, Any] = {"channels": list(model.channels)}
+        for attribute in ("classes", "fallbacks", "power", "order", "weighting", "info"):
+            if hasattr(model, attribute):
+                value = getattr(model, attribute)
+                entry[attribute] = list(value) if attribute == "classes" else (
+                    dict(value) if isinstance(value, Mapping) else value
+                )
+        header["models"][name] = entry
+        for field_name in _ARRAYS[name]:
+            arrays[f"{name}.{field_name}"] = np.asarray(getattr(model, field_name), np.float64)
+    arrays["header"] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)
+    with open(path, "wb") as handle:
+        np.savez(handle, **arrays)
+
+
+def load_baselines(path: Any) -> tuple[dict[str, Any], list[str]]:
+    """Read a file of :func:`save_baselines`: (baselines by name, training uids).
+
+    Raises
+    ------
+    TrainingError
+        The file is missing, not a baselines file, or of another format.
+    """
+    import json
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            header = json.loads(bytes(data["header"]).decode("utf-8"))
+            arrays = {key: np.array(data[key]) for key in data.files if key != "header"}
+    except FileNotFoundError:
+        raise TrainingError(f"{path}: no such baselines file") from None
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        raise TrainingError(f"{path}: not a dam_live baselines file ({exc})") from None
+    if not isinstance(header, dict) or header.get("format") != BASELINES_FORMAT:
+        raise TrainingError(f"{path}: baselines file format {header.get('format')!r}, expected {BASELINES_FORMAT}")
+    models: dict[str, Any] = {}
+    for name, entry in header["models"].items():
+        if name not in _TYPES:
+            raise TrainingError(f"{path}: unknown baseline {name!r}")
+        kwargs: dict[str, Any] = {"channels": tuple(entry["channels"])}
+        for attribute in ("classes", "fallbacks", "power", "order", "weighting", "info"):
+            if attribute in entry:
+                kwargs[attribute] = tuple(entry[attribute]) if attribute == "classes" else entry[attribute]
+        for field_name in _ARRAYS[name]:
+            key = f"{name}.{field_name}"
+            if key not in arrays:
+                raise TrainingError(f"{path}: {name} lacks its {field_name!r} array")
+            kwargs[field_name] = arrays[key]
+        models[name] = _TYPES[name](**kwargs)
+    return models, list(header["train_uids"])

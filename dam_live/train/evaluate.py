@@ -213,6 +213,27 @@ def fit_baselines(
     }
 
 
+def _reuse_baselines(path: Any, train: Sequence[Utterance], channels: Sequence[str], say) -> dict[str, Any] | None:
+    """The baselines saved at *path* if they fit this evaluation, else None."""
+    import os
+
+    if path is None or not os.path.exists(path):
+        return None
+    from .baselines import load_baselines
+
+    saved, uids = load_baselines(path)
+    if set(uids) != {u.uid for u in train}:
+        say(f"{path} was fitted on other training utterances: fitting again")
+        return None
+    if set(saved) != {"cohen_massaro", "mmm", "static", "mean_pose"} or any(
+        tuple(m.channels) != tuple(channels) for m in saved.values()
+    ):
+        say(f"{path} holds other baselines or channels: fitting again")
+        return None
+    say(f"reusing the baselines fitted on these {len(uids)} training utterances from {path}")
+    return saved
+
+
 def _check_disjoint(train: Sequence[Utterance], test: Sequence[Utterance]) -> None:
     overlap = sorted({u.uid for u in train} & {u.uid for u in test})
     if overlap:
@@ -238,6 +259,7 @@ def evaluate(
     lookahead: float = DEFAULT_LOOKAHEAD,
     progress: bool = False,
     log: Callable[[str], None] | None = None,
+    baselines_file: Any = None,
 ) -> dict[str, Any]:
     """Score DAM, streaming DAM, the baselines and the floors on held-out utterances.
 
@@ -262,6 +284,10 @@ def evaluate(
         tqdm progress bars on stderr.
     log : callable, optional
         Receives one line per step (for a CLI's stderr).
+    baselines_file : path, optional
+        Reuse the baselines saved there when they were fitted on exactly
+        these training utterances and channels; otherwise fit them and save
+        them there (:func:`dam_live.train.baselines.save_baselines`).
 
     Returns
     -------
@@ -320,8 +346,15 @@ def evaluate(
         else:
             source = "the given model"
 
-    say(f"fitting the baselines on {len(train)} training utterances")
-    baselines = fit_baselines(train, channels, min_frames=int(settings["min_frames"]), progress=progress)
+    baselines = _reuse_baselines(baselines_file, train, channels, say)
+    if baselines is None:
+        say(f"fitting the baselines on {len(train)} training utterances")
+        baselines = fit_baselines(train, channels, min_frames=int(settings["min_frames"]), progress=progress)
+        if baselines_file is not None:
+            from .baselines import save_baselines
+
+            save_baselines(baselines_file, baselines, train_uids=[u.uid for u in train])
+            say(f"saved the fitted baselines to {baselines_file}")
 
     say(f"scoring on {len(test)} test utterances")
     targets = [u.select(channels).values for u in test]

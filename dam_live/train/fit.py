@@ -68,7 +68,7 @@ DEFAULT_RIDGE = 1.0
 #: every trained model's metadata, so a model can be re-fitted as it was).
 FIT_DEFAULTS: dict[str, Any] = {
     "order": 3,
-    "output_form": "sum",
+    "output_form": "normalised",
     "ridge": DEFAULT_RIDGE,
     "truncation": 3.0,
     "duration_cap": 0.3,
@@ -76,8 +76,11 @@ FIT_DEFAULTS: dict[str, Any] = {
     "sigma_init": 0.5,
     "sigma_bounds": (0.05, 3.0),
     "per_channel_spans": False,
-    "separate_spans": False,
+    "separate_spans": True,
     "learn_lead": False,
+    "learn_weights": False,
+    "per_channel_weights": False,
+    "weight_bounds": (0.01, 100.0),
     "lead": 0.0,
     "lead_bounds": (-0.2, 0.2),
     "min_frames": 25,
@@ -139,7 +142,8 @@ class FitResult:
     model : DamModel, the fitted model (coefficients rounded as saved)
     history : list of float, E after each round
     rounds : int
-    converged : bool, the relative decrease fell below the tolerance
+    converged : bool, the search ended on the tolerance (or L-BFGS-B's own
+        convergence test); ``info["stop_reason"]`` says why it stopped
     train_rmse : float, RMSE per frame and channel on the training frames
     seconds : float, wall time of the fit (without loading)
     """
@@ -311,7 +315,7 @@ def fit_settings(model: DamModel) -> dict[str, Any]:
             order=model.order, output_form=model.output_form, truncation=model.truncation,
             duration_cap=model.duration_cap, epsilon=model.epsilon,
         )
-    for key in ("sigma_bounds", "lead_bounds"):
+    for key in ("sigma_bounds", "lead_bounds", "weight_bounds"):
         settings[key] = tuple(settings[key])
     return settings
 
@@ -332,6 +336,12 @@ def _check_settings(s: Mapping[str, Any]) -> None:
     low, high = s["sigma_bounds"]
     if not (0 < low <= s["sigma_init"] <= high):
         raise bad("sigma_bounds", f"expected 0 < low <= sigma_init ({s['sigma_init']}) <= high")
+    low, high = s["weight_bounds"]
+    if not (0 < low <= 1.0 <= high):
+        raise bad("weight_bounds", "expected 0 < low <= 1 <= high")
+    if (s["learn_weights"] or s["per_channel_weights"]) and s["output_form"] != "normalised":
+        raise bad("output_form", "dominance weights only matter in the normalised form (in the sum "
+                  "form they are a scale of the animeme): use output_form='normalised'")
     low, high = s["lead_bounds"]
     if not (-0.5 <= low <= s["lead"] <= high <= 0.5):
         raise bad("lead_bounds", f"expected -0.5 <= low <= lead ({s['lead']}) <= high <= 0.5")
@@ -358,15 +368,19 @@ class _Problem:
         self.penalty[0] = 0.0  # the rest pose is not penalised
 
     # spans: (K, C) arrays before/after, lead: seconds
-    def animeme_step(self, before: np.ndarray, after: np.ndarray, lead: float) -> tuple[np.ndarray, np.ndarray]:
+    def animeme_step(
+        self, before: np.ndarray, after: np.ndarray, lead: float, weight: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         from .. import kernels
 
         p = self.p
-        shared = bool(np.all(before == before[:, :1]) and np.all(after == after[:, :1]))
+        shared = bool(
+            np.all(before == before[:, :1]) and np.all(after == after[:, :1]) and np.all(weight == weight[:, :1])
+        )
         gram, rhs = kernels.train_dam_gram(
             p.times, p.frame_offsets, self.cls, p.centre - lead, p.dur, p.dspan, p.instance_offsets,
             before, after, order=self.M, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
-            normalised=self.normalised, targets=p.targets, channel_shared=shared,
+            normalised=self.normalised, targets=p.targets, channel_shared=shared, weight=weight,
         )
         solution = np.empty_like(rhs)
         for g in range(gram.shape[0]):
@@ -387,7 +401,7 @@ class _Problem:
         coef = np.ascontiguousarray(solution[1:].reshape(self.K, self.M + 1, self.C))
         return coef, rest
 
-    def loss(self, coef, rest, before, after, lead):
+    def loss(self, coef, rest, before, after, lead, weight):
         from .. import kernels
 
         p = self.p
@@ -395,6 +409,7 @@ class _Problem:
             p.times, p.frame_offsets, self.cls, p.centre - lead, p.dur, p.dspan, p.instance_offsets,
             coef, before, after, rest, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
             normalised=self.normalised, targets=p.targets, want_lead=bool(self.s["learn_lead"]),
+            weight=weight, want_weight=True,
         )
 
     def ridge_term(self, coef: np.ndarray) -> float:
@@ -412,7 +427,8 @@ _PATIENCE = 3
 
 
 class _Spans:
-    """The free span parameters as one vector (log sigma, optional lead)."""
+    """The free dominance parameters as one vector: log sigma (and log
+    sigma_after when separate), optional log weights, optional lead."""
 
     def __init__(self, K: int, C: int, s: Mapping[str, Any]) -> None:
         self.K, self.C = K, C
@@ -420,35 +436,53 @@ class _Spans:
         self.size = int(np.prod(self.shape))
         self.separate = bool(s["separate_spans"])
         self.learn_lead = bool(s["learn_lead"])
+        learn_weights = bool(s["learn_weights"] or s["per_channel_weights"])
+        self.weight_shape = ((K, C) if s["per_channel_weights"] else (K,)) if learn_weights else None
+        self.weight_size = int(np.prod(self.weight_shape)) if learn_weights else 0
+        self.n_spans = self.size * (2 if self.separate else 1)
         low, high = (math.log(b) for b in s["sigma_bounds"])
-        n_spans = self.size * (2 if self.separate else 1)
+        weight_bounds = tuple(math.log(b) for b in s["weight_bounds"])
         lead_bounds = tuple(b / _LEAD_UNIT for b in s["lead_bounds"])
-        self.bounds = [(low, high)] * n_spans + ([lead_bounds] if self.learn_lead else [])
+        self.bounds = (
+            [(low, high)] * self.n_spans
+            + [weight_bounds] * self.weight_size
+            + ([lead_bounds] if self.learn_lead else [])
+        )
 
-    def unpack(self, x: np.ndarray, lead: float) -> tuple[np.ndarray, np.ndarray, float]:
+    def unpack(self, x: np.ndarray, lead: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+        """(before (K, C), after (K, C), lead, weight (K, C))."""
         before = np.exp(x[: self.size]).reshape(self.shape)
         after = np.exp(x[self.size : 2 * self.size]).reshape(self.shape) if self.separate else before
         if self.learn_lead:
             lead = float(x[-1]) * _LEAD_UNIT
-        return self._full(before), self._full(after), lead
+        return self._full(before), self._full(after), lead, self._full(self._weights(x))
+
+    def _weights(self, x: np.ndarray) -> np.ndarray:
+        if self.weight_shape is None:
+            return np.ones(self.K)
+        return np.exp(x[self.n_spans : self.n_spans + self.weight_size]).reshape(self.weight_shape)
 
     def _full(self, sigma: np.ndarray) -> np.ndarray:
         if sigma.ndim == 1:
             sigma = np.repeat(sigma[:, None], self.C, axis=1)
         return np.ascontiguousarray(sigma, np.float64)
 
-    def pack_gradient(self, grad_before: np.ndarray, grad_after: np.ndarray, grad_lead: float) -> np.ndarray:
+    def pack_gradient(
+        self, grad_before: np.ndarray, grad_after: np.ndarray, grad_lead: float, grad_weight: np.ndarray
+    ) -> np.ndarray:
         reduce = (lambda g: g.sum(axis=1)) if len(self.shape) == 1 else (lambda g: g)
         if self.separate:
             parts = [reduce(grad_before).ravel(), reduce(grad_after).ravel()]
         else:
             parts = [reduce(grad_before + grad_after).ravel()]
+        if self.weight_shape is not None:
+            parts.append((grad_weight.sum(axis=1) if len(self.weight_shape) == 1 else grad_weight).ravel())
         if self.learn_lead:
             parts.append(np.array([grad_lead * _LEAD_UNIT]))
         return np.concatenate(parts)
 
     def initial(self, sigma: float, lead: float) -> np.ndarray:
-        parts = [np.full(self.size * (2 if self.separate else 1), math.log(sigma))]
+        parts = [np.full(self.n_spans, math.log(sigma)), np.zeros(self.weight_size)]
         if self.learn_lead:
             parts.append(np.array([lead / _LEAD_UNIT]))
         return np.concatenate(parts)
@@ -462,6 +496,11 @@ class _Spans:
             before = np.repeat(before[:, None], self.C, axis=1)
             after = np.repeat(after[:, None], self.C, axis=1)
         parts = [before.ravel()] + ([after.ravel()] if self.separate else [])
+        if self.weight_shape is not None:
+            weight = np.log(simple._weights(x)).reshape(simple.weight_shape or (self.K,))
+            if len(self.weight_shape) == 2 and weight.ndim == 1:
+                weight = np.repeat(weight[:, None], self.C, axis=1)
+            parts.append(weight.ravel())
         if self.learn_lead:
             parts.append(x[-1:] if simple.learn_lead else np.array([0.0]))
         return np.concatenate(parts)
@@ -470,6 +509,10 @@ class _Spans:
         before = np.exp(x[: self.size]).reshape(self.shape)
         after = np.exp(x[self.size : 2 * self.size]).reshape(self.shape) if self.separate else None
         return before, after
+
+    def weight_field(self, x: np.ndarray) -> np.ndarray | None:
+        """The model's ``weight`` field (None when weights are not learnt)."""
+        return None if self.weight_shape is None else self._weights(x)
 
 
 def _fit_alternating(problem, spans, x, lower, upper, s, progress):
@@ -483,14 +526,14 @@ def _fit_alternating(problem, spans, x, lower, upper, s, progress):
     bar = _progress(s["max_rounds"], enabled=progress)
     try:
         for rounds in range(1, s["max_rounds"] + 1):
-            before, after, lead = spans.unpack(x, s["lead"])
-            coef, rest = problem.animeme_step(before, after, lead)
+            before, after, lead, weight = spans.unpack(x, s["lead"])
+            coef, rest = problem.animeme_step(before, after, lead, weight)
             penalty = problem.ridge_term(coef)
 
             def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
-                b, a, l = spans.unpack(z, s["lead"])
-                loss, _, gb, ga, gl = problem.loss(coef, rest, b, a, l)
-                return loss + penalty, spans.pack_gradient(gb, ga, gl)
+                b, a, l, w = spans.unpack(z, s["lead"])
+                loss, _, gb, ga, gl, gw = problem.loss(coef, rest, b, a, l, w)
+                return loss + penalty, spans.pack_gradient(gb, ga, gl, gw)
 
             result = minimize(
                 objective, x, jac=True, method="L-BFGS-B", bounds=spans.bounds,
@@ -507,7 +550,8 @@ def _fit_alternating(problem, spans, x, lower, upper, s, progress):
                 break
     finally:
         bar.close()
-    return x, history, rounds, converged
+    reason = "relative decrease below the tolerance" if converged else f"{rounds} rounds done"
+    return x, history, rounds, converged, reason
 
 
 def _fit_projected(problem, spans, x, lower, upper, s, progress):
@@ -523,10 +567,10 @@ def _fit_projected(problem, spans, x, lower, upper, s, progress):
     from scipy.optimize import minimize
 
     def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
-        b, a, l = spans.unpack(z, s["lead"])
-        coef, rest = problem.animeme_step(b, a, l)
-        loss, _, gb, ga, gl = problem.loss(coef, rest, b, a, l)
-        return loss + problem.ridge_term(coef), spans.pack_gradient(gb, ga, gl)
+        b, a, l, w = spans.unpack(z, s["lead"])
+        coef, rest = problem.animeme_step(b, a, l, w)
+        loss, _, gb, ga, gl, gw = problem.loss(coef, rest, b, a, l, w)
+        return loss + problem.ridge_term(coef), spans.pack_gradient(gb, ga, gl, gw)
 
     history: list[float] = [objective(x)[0]]
     limit = s["max_rounds"] * s["dominance_iterations"]
@@ -551,7 +595,8 @@ def _fit_projected(problem, spans, x, lower, upper, s, progress):
     finally:
         bar.close()
     converged = bool(result.success) or result.status == 99
-    return np.clip(result.x, lower, upper), history, len(history) - 1, converged
+    reason = "relative decrease below the tolerance" if result.status == 99 else str(result.message)
+    return np.clip(result.x, lower, upper), history, len(history) - 1, converged, reason
 
 
 def fit_dam(
@@ -579,12 +624,18 @@ def fit_dam(
         Keyword settings, defaults in :data:`FIT_DEFAULTS`:
 
         order (3) : polynomial order M.
-        output_form ("sum") : "sum" or "normalised".
+        output_form ("normalised") : "sum" (the seed paper's words) or
+        "normalised"; normalised won on held-out GRID data (MODEL_CARD.md).
         ridge (1.0) : lambda of the ridge term (summed-squared-error units).
         truncation (3.0), duration_cap (0.3 s), epsilon (1e-4) : as in the model.
         sigma_init (0.5), sigma_bounds ((0.05, 3.0)) : span start and bounds.
-        per_channel_spans (False) : sigma of shape (K, C) instead of (K,).
-        separate_spans (False) : fit sigma_after (carry-over) apart from sigma.
+        per_channel_spans (False) : sigma of shape (K, C) instead of (K,)
+        (about ten times the fit time).
+        separate_spans (True) : fit sigma_after (carry-over) apart from sigma
+        (anticipation); False gives the paper's symmetric spans.
+        learn_weights (False), per_channel_weights (False), weight_bounds
+        ((0.01, 100)) : fit the dominance weights ("weighted Gaussian
+        dominance"), per class, or per class and channel; normalised form only.
         learn_lead (False), lead (0.0 s), lead_bounds ((-0.2, 0.2) s) : the
         lead time (fitted when learn_lead, else held at lead).
         min_frames (25) : frames a phoneme needs to get its own class.
@@ -629,23 +680,31 @@ def fit_dam(
     x = spans.initial(s["sigma_init"], s["lead"])
     history: list[float] = []
     rounds = 0
-    if s["per_channel_spans"] or s["separate_spans"]:
-        # Richer spans have local minima: start them from the fitted shared,
-        # symmetric spans (each copied to every channel and side).
-        simple_settings = {**s, "per_channel_spans": False, "separate_spans": False}
+    if s["per_channel_spans"] or s["per_channel_weights"]:
+        # Per-channel spans and weights have local minima: start them from the
+        # fitted ones shared by all channels (copied to every channel). Separate
+        # spans are not staged the same way: from the symmetric optimum they
+        # settle in a worse minimum than from sigma_init on GRID (MODEL_CARD.md).
+        simple_settings = {**s, "per_channel_spans": False, "per_channel_weights": False}
         simple = _Spans(problem.K, problem.C, simple_settings)
         z = simple.initial(s["sigma_init"], s["lead"])
-        z, history, rounds, _ = fit(problem, simple, z, *_limits(simple), simple_settings, progress)
+        z, history, rounds, _, _ = fit(problem, simple, z, *_limits(simple), simple_settings, progress)
         x = np.clip(spans.expand(simple, z), *_limits(spans))
-    x, more, extra, converged = fit(problem, spans, x, *_limits(spans), s, progress)
+    x, more, extra, converged, reason = fit(problem, spans, x, *_limits(spans), s, progress)
     history, rounds = history + more, rounds + extra
 
     # Finish with an exact animeme step for the final spans, then round.
-    before, after, lead = spans.unpack(x, s["lead"])
-    coef, rest = problem.animeme_step(before, after, lead)
+    before, after, lead, weight = spans.unpack(x, s["lead"])
     digits = s["significant_digits"]
+    weight_field = spans.weight_field(x)
+    if weight_field is not None:
+        # Round the weights first: the animemes are solved for the weights as saved.
+        weight_field = round_significant(weight_field, digits)
+        weight = spans._full(weight_field)
+    coef, rest = problem.animeme_step(before, after, lead, weight)
     sigma, sigma_after = spans.sigma_fields(x)
     model_fields = dict(
+        weight=weight_field,
         coefficients=round_significant(coef, digits),
         sigma=round_significant(sigma, digits),
         sigma_after=None if sigma_after is None else round_significant(sigma_after, digits),
@@ -664,6 +723,7 @@ def fit_dam(
         "settings": recorded,
         "rounds": rounds,
         "converged": converged,
+        "stop_reason": reason,
         "objective_history": [float(f"{e:.7g}") for e in history],
         "fit_seconds": round(seconds, 2),
         "class_frames": {p: int(n) for p, n in zip(PHONEMES, packed.phoneme_frames()) if n > 0},
@@ -687,7 +747,9 @@ def fit_dam(
     )
     # The training error of the model as saved (rounded), by the fit's kernel.
     span_before, span_after = model.span_arrays()
-    loss = problem.loss(model.coefficients, model.rest_pose, span_before, span_after, model.lead)[0]
+    loss = problem.loss(
+        model.coefficients, model.rest_pose, span_before, span_after, model.lead, model.weight_array()
+    )[0]
     train_rmse = math.sqrt(loss / packed.targets.size)
     info["train_rmse"] = round(train_rmse, 6)
     meta["training"] = {**dict(meta.get("training", {})), **info}
