@@ -20,7 +20,6 @@ from dam_live.io.livelink import write_livelink_csv
 from dam_live.io.textgrid import write_textgrid
 from dam_live.model import DamModel, default_fallbacks
 from dam_live.preview.compare import (
-    BASELINE_LABELS,
     Comparison,
     build_comparison,
     fit_baseline,
@@ -29,7 +28,6 @@ from dam_live.preview.compare import (
     shared_channels,
     spread_sample,
 )
-from dam_live.synth import synthesize
 from dam_live.train.baselines import save_baselines
 from dam_live.train.evaluate import predict_offline, split_uids
 
@@ -242,7 +240,7 @@ def test_cli_compare_user_errors(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def gl_mouth_box():
-    """The pixel box of a wide-open mouth in a 160x160 head tile."""
+    """The pixel box of a wide-open mouth in a 160x160 head tile (skips without headless GL)."""
     from dam_live.preview.renderer import FaceRenderer
 
     try:
@@ -250,6 +248,11 @@ def gl_mouth_box():
             return renderer.mouth_box([1.0], ["JawOpen"])
     except RenderError as error:
         pytest.skip(f"no headless GL: {error}")
+
+
+@pytest.fixture(scope="module")
+def headless_gl(gl_mouth_box):
+    """Skips the test when there is no headless GL."""
 
 
 def _tiles(frame: np.ndarray, n: int = 3) -> list[np.ndarray]:
@@ -287,7 +290,7 @@ def test_grid_compare_renders_three_moving_mouths(grid_dir, gl_mouth_box, tmp_pa
 
 @pytest.mark.gl
 @pytest.mark.skipif(shutil.which("ffprobe") is None, reason="ffmpeg not installed")
-def test_mp4_with_a_baselines_file_gets_the_audio(rng, utterances, tmp_path, capsys, gl_mouth_box):
+def test_mp4_with_a_baselines_file_gets_the_audio(rng, utterances, tmp_path, capsys, headless_gl):
     folder = _write_folder(tmp_path / "set", utterances)
     model_path = tmp_path / "model.json"
     _model(rng).save(model_path)
@@ -299,7 +302,7 @@ def test_mp4_with_a_baselines_file_gets_the_audio(rng, utterances, tmp_path, cap
             "--baseline", "static", "--headless", "--out", str(out), "--size", "64x48", "--fps", "10"]  # fmt: skip
     assert main(args) == 0, capsys.readouterr().err
     err = capsys.readouterr().err
-    assert f"static poses from {baselines_path} ({len(TRAIN_UIDS)} training utterances)" in err
+    assert f"baselines static from {baselines_path} ({len(TRAIN_UIDS)} training utterances)" in err
     assert "fitting" not in err
     probe = subprocess.run(
         ["ffprobe", "-v", "error", "-count_frames", "-show_entries", "stream=codec_type,width,height,nb_read_frames",

@@ -45,7 +45,7 @@ examples:
   dam-live preview --phonemes speech.jsonl --wav speech.wav --headless --out speech.mp4
   dam-live preview --text "oh my" --headless --out frames/ --size 320x320 --fps 25
   dam-live preview --compare ../shared/data/grid-s1 --baseline static --headless --out cmp.mp4
-  dam-live preview --compare ../shared/data/grid-s1 --baselines grid.npz --baseline cohen_massaro \
+  dam-live preview --compare ../shared/data/grid-s1 --baselines grid.npz --baseline cohen_massaro \\
       --utterance bbal6n --headless --out cmp.mp4
 """
 
@@ -238,7 +238,13 @@ def _run_compare(args: argparse.Namespace) -> int:
         from ..train.baselines import load_baselines
 
         baselines, train_uids = load_baselines(args.baselines)
-        log(f"{BASELINE_LABELS[args.baseline]} from {args.baselines} ({len(train_uids)} training utterances)")
+        log(f"baselines {', '.join(sorted(baselines))} from {args.baselines} ({len(train_uids)} training utterances)")
+    else:
+        slow = " (several minutes)" if args.baseline == "cohen_massaro" else ""
+        log(
+            f"no --baselines file: fitting {BASELINE_LABELS[args.baseline]} here on at most {args.max_train} "
+            f"training utterances{slow}; 'dam-live eval --baselines FILE' fits all on the full training part once"
+        )
     comparison = build_comparison(
         args.compare, model, baseline=args.baseline, uid=args.utterance, baselines=baselines,
         baseline_train_uids=train_uids, fit=baselines is None, max_train=args.max_train,
@@ -258,13 +264,12 @@ def _run_compare(args: argparse.Namespace) -> int:
         if audio is None:
             log(f"warning: no audio file beside {comparison.uid}'s capture: the video is silent")
     frame_size = (size[0] * 3, size[1])
-    with FaceRenderer(size, framing=args.framing) as renderer:
-        with open_frame_writer(args.out, size=frame_size, fps=fps, audio=audio) as writer:
-            frames = render_side_by_side(
-                shown.tiles(), tile_size=size, overlay=not args.no_overlay, renderer=renderer
-            )
-            for frame in frames:
-                writer.write(frame)
+    with (
+        FaceRenderer(size, framing=args.framing) as renderer,
+        open_frame_writer(args.out, size=frame_size, fps=fps, audio=audio) as writer,
+    ):
+        for frame in render_side_by_side(shown.tiles(), tile_size=size, overlay=not args.no_overlay, renderer=renderer):
+            writer.write(frame)
     if renderer.dropped_values:
         log(f"warning: {renderer.dropped_values} non-finite weight(s) drawn as 0")
     print(

@@ -9,6 +9,8 @@ Modules (import them directly; nothing heavy is imported here):
 * :mod:`.writers` -- PNG folder, GIF and MP4 (ffmpeg) frame writers.
 * :mod:`.window` -- the interactive moderngl-window player.
 * :mod:`.live` -- record the JSON frame stream of ``dam-live serve``.
+* :mod:`.compare` -- recorded vs DAM vs a baseline on one held-out utterance
+  (the data of ``dam-live preview --compare``).
 
 The command line is ``dam-live preview`` (:mod:`dam_live.cli.preview`).
 """

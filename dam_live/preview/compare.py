@@ -29,9 +29,10 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -130,7 +131,7 @@ class Comparison:
         """``(label, weights, channels)`` per tile, for :func:`render_side_by_side`."""
         return [(label, w, self.channels) for label, w in zip(self.labels, (self.recorded, self.dam, self.baseline))]
 
-    def resampled(self, fps: float) -> "Comparison":
+    def resampled(self, fps: float) -> Comparison:
         """The sequences at ``times[0] + i / fps`` over the same span, linearly interpolated."""
         from ..synth import frame_times
 
@@ -147,7 +148,7 @@ class Comparison:
             baseline=interpolate(self.baseline),
         )  # fmt: skip
 
-    def head(self, frames: int) -> "Comparison":
+    def head(self, frames: int) -> Comparison:
         """The first *frames* frames only (at least one)."""
         if int(frames) < 1:
             raise ConfigError(f"frame limit must be at least 1, got {frames!r}")
@@ -293,7 +294,7 @@ def fit_baseline(
     if name == "mean_pose":
         return fits.fit_mean_pose(train, channels=channels)
     classes, fallbacks, _ = choose_classes(pack_utterances(train, channels), min_frames=min_frames)
-    common = dict(channels=channels, classes=classes, fallbacks=fallbacks)
+    common = {"channels": channels, "classes": classes, "fallbacks": fallbacks}
     if name == "static":
         return fits.fit_static(train, **common)
     if name == "mmm":
@@ -454,7 +455,8 @@ def build_comparison(
         if not channels:
             raise DataError(f"the data has none of the model's channels ({_listing(model.channels)})")
         of_all = f" of the {len(pool)}" if len(train_uids) < len(pool) else ""
-        say(f"fitting {BASELINE_LABELS[baseline]} on {len(train)}{of_all} training utterances ({len(channels)} channels)")
+        label = BASELINE_LABELS[baseline]
+        say(f"fitting {label} on {len(train)}{of_all} training utterances ({len(channels)} channels)")
         fitted = fit_baseline(
             baseline, train, channels, min_frames=int(fit_settings(model)["min_frames"]), progress=progress
         )

@@ -17,7 +17,8 @@ def default_data_path() -> Path:
 def measure_training_speed(
     *, data: str | Path | None = None, quick: bool = False, channels: str = "mouth", **settings: Any
 ) -> dict[str, Any]:
-    """Time loading a data set and fitting DAM on all of it (default settings).
+    """Time loading a data set and fitting DAM on all of it, with the settings
+    the embedded default model was trained with (its recipe, on every utterance).
 
     Parameters
     ----------
@@ -27,7 +28,7 @@ def measure_training_speed(
         Use the first 100 utterances only.
     channels : str, default "mouth"
     **settings
-        Passed to :func:`dam_live.train.fit.fit_dam`.
+        Passed to :func:`dam_live.train.fit.fit_dam`, over the default model's.
 
     Returns
     -------
@@ -37,7 +38,8 @@ def measure_training_speed(
         ``load_seconds``, ``warm_up_seconds`` (numba cache load / compile,
         on three utterances), ``fit_seconds``, ``total_seconds`` (load +
         fit), ``frames_per_second`` (training frames over fit time),
-        ``train_rmse`` and ``threads`` (numba threads).
+        ``train_rmse``, ``threads`` (numba threads) and ``settings`` (the
+        settings that differ from :data:`dam_live.train.fit.FIT_DEFAULTS`).
     """
     path = Path(data) if data is not None else default_data_path()
     if not path.exists():
@@ -45,7 +47,11 @@ def measure_training_speed(
     import numba
 
     from ..io.dataset import load_dataset
-    from .fit import fit_dam
+    from ..model import load_default_model
+    from .fit import FIT_DEFAULTS, fit_dam, fit_settings
+
+    recipe = fit_settings(load_default_model())
+    recipe.update(settings)
 
     started = time.perf_counter()
     utterances, _ = load_dataset(path, limit=100 if quick else None)
@@ -53,7 +59,7 @@ def measure_training_speed(
     warm = time.perf_counter()
     fit_dam(utterances[:3], channels=channels, max_rounds=1, dominance_iterations=1, min_frames=1)
     warm_up = time.perf_counter() - warm
-    result = fit_dam(utterances, channels=channels, **settings)
+    result = fit_dam(utterances, channels=channels, **recipe)
     info = result.info
     return {
         "data": str(path),
@@ -69,4 +75,5 @@ def measure_training_speed(
         "frames_per_second": round(info["n_frames"] / result.seconds, 1),
         "train_rmse": round(result.train_rmse, 6),
         "threads": numba.get_num_threads(),
+        "settings": {k: v for k, v in recipe.items() if FIT_DEFAULTS.get(k) != v},
     }
