@@ -12,6 +12,7 @@ A model file is JSON, human-readable and versioned. Format version 1::
       "sigma": [...K] or [[...C], ...K],                  # span of each class
       "sigma_after": null | same shape as sigma,          # carry-over span (optional)
       "weight": absent | [...K] or [[...C], ...K],         # dominance weight (optional)
+      "hold_ends": absent | true,                         # clamp u to [-1/2, 1/2] (optional)
       "output_form": "sum" | "normalised",
       "truncation": 3.0,                                  # K_trunc, in spans
       "duration_cap": 0.3,                                # seconds
@@ -37,6 +38,10 @@ In the normalised form epsilon also anchors the output to the rest pose
 where the dominances thin out (before the first phoneme of an utterance,
 after the last); a tiny epsilon holds the nearest animeme until its
 truncation instead.
+
+With ``hold_ends`` the animeme is evaluated at u clamped to [-1/2, 1/2]: it
+holds its end values outside its phoneme instead of extrapolating the
+polynomial into the neighbours' time.
 
 ``weight`` is the seed's "weighted Gaussian dominance": how strongly a class
 holds the mouth against its neighbours (1 when absent). It only matters in
@@ -109,6 +114,7 @@ class DamModel:
         Carry-over span; ``None`` means symmetric (= sigma).
     weight : np.ndarray or None [shape=(K,) or (K, C), positive]
         Dominance weight of each class; ``None`` means 1 everywhere.
+    hold_ends : bool, clamp the normalised time u to [-1/2, 1/2] (default False)
     output_form : {"sum", "normalised"}
     truncation : float, spans beyond which an instance is ignored
     duration_cap : float, seconds, cap on the duration used for spans
@@ -133,6 +139,7 @@ class DamModel:
     rest_pose: np.ndarray | None = None
     sigma_after: np.ndarray | None = None
     weight: np.ndarray | None = None
+    hold_ends: bool = False
     fallbacks: Mapping[str, str] = field(default_factory=dict)
     mean_durations: Mapping[str, float] = field(default_factory=dict)
     metadata: Mapping[str, Any] = field(default_factory=dict)
@@ -210,6 +217,7 @@ class DamModel:
             # Absent rather than null when unused: files without weights stay
             # readable by dam_live versions that predate the field.
             **({} if self.weight is None else {"weight": self.weight.tolist()}),
+            **({"hold_ends": True} if self.hold_ends else {}),
             "output_form": self.output_form,
             "truncation": self.truncation,
             "duration_cap": self.duration_cap,
@@ -319,6 +327,8 @@ def _validate(model: DamModel) -> None:
     put("sigma", sigma)
     if model.sigma_after is not None:
         put("sigma_after", _array("sigma_after", model.sigma_after, sigma.shape, positive=True))
+    if not isinstance(model.hold_ends, bool):
+        raise ModelError(f"hold_ends: expected true or false, got {model.hold_ends!r}")
     if model.weight is not None:
         weight = _array("weight", model.weight, positive=True)
         if weight.shape not in ((K,), (K, C)):

@@ -54,6 +54,8 @@ def evaluate_reference(
     weight = model.weight_array()[cls][None]  # (1, N, C)
     dominance = np.where(inside, weight * np.exp(-(dt**2) / (2.0 * span**2)), 0.0)  # (T, N, C)
     u = dt / instances.dur[None, :, None]
+    if model.hold_ends:
+        u = np.clip(u, -0.5, 0.5)
     coefficients = model.coefficients[cls]  # (N, M+1, C)
     powers = u[..., None] ** np.arange(model.order + 1)  # (T, N, 1, M+1)
     animeme = np.einsum("tnxm,nmc->tnc", powers, coefficients)

@@ -48,6 +48,7 @@ def model_kernel_args(model: DamModel) -> dict:
         "reach": float(model.truncation * model.max_span() * model.duration_cap),
         "normalised": model.output_form == "normalised",
         "shared_span": shared,
+        "hold_ends": bool(model.hold_ends),
         "rest": np.array(model.rest_pose, dtype=np.float64),
     }
     object.__setattr__(model, "_kernel_args", args)
@@ -85,7 +86,7 @@ def evaluate_instances(
         np.ascontiguousarray(instances.dur), np.ascontiguousarray(instances.dspan),
         np.ascontiguousarray(instances.fade), float(fade_length), a["coef"], a["span_before"],
         a["span_after"], a["weight"], a["truncation"], a["epsilon"], a["reach"], a["normalised"],
-        a["shared_span"], a["rest"], out,
+        a["shared_span"], a["hold_ends"], a["rest"], out,
     )
     return out
 

@@ -21,6 +21,7 @@ def random_model(
     lead: float = 0.0,
     truncation: float = 3.0,
     weighted: bool = False,
+    hold_ends: bool = False,
 ) -> DamModel:
     """A random valid model; *weighted* adds dominance weights of the spans' shape."""
     classes = ["sil", *rng.choice(PHONEMES[1:], size=n_classes - 1, replace=False).tolist()]
@@ -42,7 +43,9 @@ def random_model(
         mean_durations={"sil": 0.2, "AA": 0.1},
     )
     # Drawn last, so unweighted models stay what they were for a given seed.
-    return model.replace(weight=np.exp(rng.normal(0.0, 1.0, shape))) if weighted else model
+    if weighted:
+        model = model.replace(weight=np.exp(rng.normal(0.0, 1.0, shape)))
+    return model.replace(hold_ends=True) if hold_ends else model
 
 
 def random_events(

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from dam_live.live.espeak import espeak_available
+from dam_live.model import load_default_model
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [
@@ -109,7 +110,9 @@ def test_say_writes_a_wav_and_drives_ws_and_vmc_clients(tmp_path):
     assert 0.8 < seconds < 4.0
     jaws = [f["weights"]["JawOpen"] for f in frames]
     assert len(frames) > 10
-    assert max(jaws) > 0.3 and jaws[-1] < 0.01  # the jaw moves, then rests
+    model = load_default_model()
+    rest = model.rest_pose[model.channels.index("JawOpen")]
+    assert max(jaws) > 0.3 and abs(jaws[-1] - rest) < 0.01  # the jaw moves, then rests
     seqs = [f["seq"] for f in frames]
     assert seqs == sorted(seqs)
     assert max(vmc.values["JawOpen"]) > 0.3

@@ -18,6 +18,7 @@ import pytest
 
 from dam_live.cli import build_parser
 from dam_live.errors import ConfigError
+from dam_live.model import load_default_model
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.network
@@ -121,7 +122,9 @@ def test_serve_on_an_ephemeral_port_then_sigint():
     kinds = [(r["type"], r.get("of") or r.get("code")) for r in replies]
     assert ("ack", "utterance") in kinds and ("ack", "phonemes") in kinds and ("error", "bad_json") in kinds
     jaws = [f["weights"]["JawOpen"] for f in frames]
-    assert len(frames) > 10 and max(jaws) > 0.3 and jaws[-1] < 1e-3  # spoke, then back at rest
+    model = load_default_model()
+    rest = model.rest_pose[model.channels.index("JawOpen")]
+    assert len(frames) > 10 and max(jaws) > 0.3 and abs(jaws[-1] - rest) < 1e-3  # spoke, then back at rest
     assert max(vmc.jaw) > 0.3
 
 
@@ -149,7 +152,8 @@ def test_serve_with_a_config_of_two_streams_then_sigterm(tmp_path):
     by_stream = {name: [next(x for x in f["frames"] if x["stream"] == name)["weights"] for f in frames] for name in ("alice", "bob")}
     assert set(by_stream["bob"][0]) == {"aa", "ih", "ou", "ee", "oh"}
     assert max(w["aa"] for w in by_stream["bob"]) > 0.2
-    assert max(w["JawOpen"] for w in by_stream["alice"]) == 0.0  # alice said nothing
+    rest = load_default_model().rest_pose[load_default_model().channels.index("JawOpen")]
+    assert all(w["JawOpen"] == pytest.approx(rest, abs=1e-4) for w in by_stream["alice"])  # alice said nothing
 
 
 def test_serve_stdin_replies_on_stdout():

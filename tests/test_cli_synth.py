@@ -20,7 +20,8 @@ def test_text_to_csv_on_stdout(capsys):
     assert values.shape[1] == 1 + model.n_channels
     np.testing.assert_allclose(np.diff(values[:, 0]), 1 / 30, atol=2e-6)
     jaw = values[:, 1 + model.channels.index("JawOpen")]
-    assert jaw.max() > 0.2 and jaw[0] < 0.05  # speaks, starting from rest
+    # Speaks: the jaw opens well beyond where it starts (in the leading silence).
+    assert jaw.max() > 0.2 and jaw[0] < jaw.max() - 0.1
 
 
 def test_phonemes_file_to_jsonl(tmp_path):

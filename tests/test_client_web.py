@@ -211,8 +211,20 @@ def send_messages(ws_url: str, *messages: dict) -> list[dict]:
 # -- tests against dam-live serve ----------------------------------------------------
 
 
-def test_mouth_opens_on_a_vowel_and_closes_on_m(page, page_url, serve):
-    server = serve()
+@pytest.fixture
+def full_range_model(tmp_path) -> str:
+    """The hand-set model's file: it poses the full ARKit range (JawOpen 0.67
+    on AA), so pixel thresholds test the client, not a training set's range
+    (the GRID-trained default opens the jaw to about 0.37)."""
+    from dam_live.train.handset import handset_model
+
+    path = tmp_path / "handset.json"
+    handset_model().save(path)
+    return str(path)
+
+
+def test_mouth_opens_on_a_vowel_and_closes_on_m(page, page_url, serve, full_range_model):
+    server = serve(0, "--model", full_range_model)
     open_page(page, page_url, server.url)
     assert page.text_content("#status") == "connected"
     assert page.get_attribute("#status", "data-state") == "connected"
@@ -253,9 +265,14 @@ def test_reconnects_after_the_server_restarts(page, page_url, serve):
     open_page(page, page_url, first.url)
     frames_before = page.evaluate("window.damLive.frames")
     first.stop()
-    page.wait_for_function("window.damLive.state === 'reconnecting'", timeout=WAIT_MS)
-    assert page.get_attribute("#status", "data-state") == "reconnecting"
-    assert page.text_content("#status").startswith("reconnecting")
+    # State, status attribute and text checked together: between two separate
+    # reads the client may already be making its next attempt ("connecting").
+    page.wait_for_function(
+        "window.damLive.state === 'reconnecting'"
+        " && document.querySelector('#status').dataset.state === 'reconnecting'"
+        " && document.querySelector('#status').textContent.startsWith('reconnecting')",
+        timeout=WAIT_MS,
+    )
     # Without frames the face rests instead of freezing mid-word.
     assert page.evaluate("Object.keys(window.damLive.weights).length") == 0
 
@@ -271,8 +288,8 @@ def test_reconnects_after_the_server_restarts(page, page_url, serve):
     second.stop()
 
 
-def test_binary_frames_drive_the_face(page, page_url, serve):
-    server = serve()
+def test_binary_frames_drive_the_face(page, page_url, serve, full_range_model):
+    server = serve(0, "--model", full_range_model)
     open_page(page, page_url, server.url, format="binary")
     assert page.evaluate("window.damLive.client.format") == "binary"
     channels = page.evaluate("window.damLive.client.channels")

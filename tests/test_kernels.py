@@ -18,7 +18,8 @@ CASES = [
     dict(output_form="sum", order=0),
     dict(output_form="normalised", order=5, truncation=4.0),
     dict(output_form="normalised", weighted=True),
-    dict(output_form="normalised", per_channel=True, asymmetric=True, weighted=True),
+    dict(output_form="normalised", per_channel=True, asymmetric=True, weighted=True, hold_ends=True),
+    dict(output_form="sum", hold_ends=True),
 ]
 
 
@@ -48,7 +49,7 @@ def test_block_kernel_fades_like_reference(rng):
     )
 
 
-@pytest.mark.parametrize("case", CASES[:4] + CASES[-2:])
+@pytest.mark.parametrize("case", CASES[:4] + CASES[-3:])
 def test_many_streams_kernel_equals_reference(rng, case):
     model = random_model(rng, n_channels=7, **case)
     n_streams, capacity = 9, 48
@@ -71,7 +72,7 @@ def test_many_streams_kernel_equals_reference(rng, case):
     kernels.evaluate_streams(
         times, counts, cls, arrays["mu"], arrays["dur"], arrays["dspan"], arrays["fade"], 0.1,
         a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"], a["epsilon"], a["reach"], a["normalised"],
-        a["shared_span"], a["rest"], out,
+        a["shared_span"], a["hold_ends"], a["rest"], out,
     )
     np.testing.assert_allclose(out, expected, atol=1e-9)
 

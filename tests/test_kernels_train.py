@@ -212,6 +212,47 @@ def test_weighted_loss_matches_reference_and_finite_differences(rng):
     assert len(plain) == 5 and plain[0] == ones[0]
 
 
+def test_held_ends_gram_loss_and_lead_gradient(rng):
+    p = _packed(rng)
+    coef = rng.normal(0, 0.3, (K, M + 1, C))
+    rest = rng.uniform(0, 0.2, C)
+    before, after = rng.uniform(0.3, 1.0, (K, C)), rng.uniform(0.3, 1.0, (K, C))
+    y = rng.normal(0, 0.3, (p["times"].size, C))
+
+    def loss(shift, truncation=30.0):
+        return kernels.train_dam_loss(
+            p["times"], p["frame_offsets"], p["cls"], p["mu"] - shift, p["dur"], p["dspan"],
+            p["instance_offsets"], coef, before, after, rest, truncation=truncation, epsilon=1e-4,
+            normalised=True, targets=y, hold_ends=True,
+        )
+
+    _, pred, *_ = loss(0.0, truncation=3.0)
+    model = _model(coef, rest, before, after, normalised=True, truncation=3.0).replace(hold_ends=True)
+    for f, j in _utterances(p):
+        n = j.stop - j.start
+        instances = Instances(p["cls"][j], p["mu"][j], p["dur"][j], p["dspan"][j], np.full(n, np.inf))
+        np.testing.assert_allclose(pred[f], evaluate_reference(model, instances, p["times"][f]), atol=1e-12)
+    unclamped = kernels.train_dam_loss(
+        p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
+        coef, before, after, rest, truncation=3.0, epsilon=1e-4, normalised=True, targets=y,
+    )[1]
+    assert np.abs(pred - unclamped).max() > 1e-3  # clamping changes the output
+    lead, h = 0.011, 1e-6
+    grad_lead = loss(lead)[4]
+    numeric = (loss(lead + h)[0] - loss(lead - h)[0]) / (2 * h)
+    assert grad_lead == pytest.approx(numeric, rel=1e-5, abs=1e-6)
+    # The design matrix holds the clamped powers of u.
+    gram, _ = kernels.train_dam_gram(
+        p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
+        before, after, order=M, truncation=3.0, epsilon=1e-4, normalised=True, targets=y,
+        channel_shared=False, hold_ends=True,
+    )
+    coef_flat = np.concatenate([[0.0], coef[:, :, 0].ravel()])
+    fitted = pred[:, 0] - rest[0]
+    # Phi a = the model's offsets from rest for channel 0: check a^T G a = |Phi a|^2.
+    assert coef_flat @ gram[0] @ coef_flat == pytest.approx(float(fitted @ fitted), rel=1e-9)
+
+
 def _cm_reference(p, alpha, theta_back, theta_fwd, offset, target, power):
     pred = np.zeros((p["times"].size, C))
     for f, j in _utterances(p):

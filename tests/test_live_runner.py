@@ -35,7 +35,24 @@ WORD = [("M", 0.10, 0.18), ("AA", 0.18, 0.38), ("P", 0.38, 0.46)]
 
 @pytest.fixture(scope="module")
 def model():
-    return load_default_model()
+    """The hand-set model: its rest pose is zero and its poses span the full
+    ARKit range, so the runner's checks can be exact. The shipped (trained)
+    default model is driven through the runner in its own test below."""
+    from dam_live.train.handset import handset_model
+
+    return handset_model()
+
+
+def test_the_embedded_default_model_speaks_and_returns_to_its_rest_pose():
+    default = load_default_model()
+    out = CollectingOutput()
+    runner = LiveRunner([StreamSpec("main", default, outputs=[out])], t0=0.0, lookahead=0.1)
+    runner.handle_text(batch(), now=0.0)
+    run_ticks(runner, 0, 120)
+    jaws = jaw(out)
+    rest = default.rest_pose[default.channels.index("JawOpen")]
+    assert jaws.max() > rest + 0.15  # the jaw opens on the vowel
+    assert jaws[-1] == pytest.approx(rest, abs=1e-3)  # and rests after the word
 
 
 def batch(events=WORD, *, stream=None, id=None, offset=0.0) -> str:

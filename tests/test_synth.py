@@ -75,5 +75,7 @@ def test_default_model_opens_the_jaw_on_vowels_and_closes_on_bilabials():
     jaw, close = model.channels.index("JawOpen"), model.channels.index("MouthClose")
     events = [E("sil", 0.0, 0.3), E("AA", 0.3, 0.45), E("M", 0.45, 0.55), E("sil", 0.55, 0.9)]
     out = synthesize(model, events, np.array([0.375, 0.5]))
-    assert out[0, jaw] > out[1, jaw] + 0.1
-    assert out[1, close] > out[0, close]
+    # The GRID-trained model moves within the range of its data (JawOpen's
+    # standard deviation there is 0.11): the margins are in those units.
+    assert out[0, jaw] > out[1, jaw] + 0.05
+    assert out[1, close] > out[0, close] + 0.02

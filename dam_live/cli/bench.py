@@ -43,8 +43,15 @@ def run(args: argparse.Namespace) -> int:
     progress = (lambda message: print(f"bench: {message} ...", file=sys.stderr, flush=True))
     results = run_core_benchmarks(quick=args.quick, progress=progress)
     if args.train:
-        progress("training speed")
-        results["training"] = _training(args)
+        progress("training speed (dam-live train defaults)")
+        results["training"] = _training(args, "cli")
+        progress("training speed (the default model's recipe)")
+        results["training_default_model"] = _training(args, "default_model")
+        fast, shipped = results["training"], results["training_default_model"]
+        if "fit_seconds" in fast and "fit_seconds" in shipped:
+            results["training_default_model"]["fit_time_ratio_to_cli_defaults"] = round(
+                shipped["fit_seconds"] / fast["fit_seconds"], 2
+            )
     if args.live:
         progress("live transports over loopback")
         results["live"] = _live(args)
@@ -55,12 +62,12 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _training(args: argparse.Namespace) -> dict:
+def _training(args: argparse.Namespace, recipe: str) -> dict:
     try:
         from ..train.speed import measure_training_speed
     except ImportError as error:
         return {"skipped": f"training benchmark not available ({error})"}
-    return measure_training_speed(data=args.data, quick=args.quick)
+    return measure_training_speed(data=args.data, quick=args.quick, recipe=recipe)
 
 
 def _live(args: argparse.Namespace) -> dict:

@@ -34,7 +34,7 @@ DEFAULTS = {
     "order": 3, "output_form": "normalised", "ridge": 1.0, "truncation": 3.0, "duration_cap": 0.3,
     "lead": 0.0, "min_frames": 25, "max_rounds": 30, "tolerance": 1e-5, "significant_digits": 7,
     "separate_spans": True, "per_channel_spans": False, "learn_lead": False,
-    "learn_weights": False, "per_channel_weights": False,
+    "learn_weights": False, "per_channel_weights": False, "hold_ends": False,
 }
 
 
@@ -84,6 +84,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--weights", choices=("none", "class", "channel"), default="none",
         help="fit dominance weights (the seed's 'weighted Gaussian dominance'): one per class, or one "
         "per class and channel (about ten times the fit time); normalised form only (default: none)",
+    )
+    parser.add_argument(
+        "--hold-ends", action="store_true",
+        help="animemes hold their end values outside their phoneme instead of extrapolating the polynomial",
     )
     parser.add_argument("--learn-lead", action="store_true", help="fit the lead time (seconds the mouth leads the audio)")
     parser.add_argument("--lead", type=float, default=D["lead"], metavar="SECONDS", help="lead time, or its start value")
@@ -155,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
         learn_lead=args.learn_lead,
         learn_weights=args.weights == "class",
         per_channel_weights=args.weights == "channel",
+        hold_ends=args.hold_ends,
         lead=args.lead,
         min_frames=args.min_frames,
         max_rounds=args.max_rounds,

@@ -81,6 +81,7 @@ FIT_DEFAULTS: dict[str, Any] = {
     "learn_weights": False,
     "per_channel_weights": False,
     "weight_bounds": (0.01, 100.0),
+    "hold_ends": False,
     "lead": 0.0,
     "lead_bounds": (-0.2, 0.2),
     "min_frames": 25,
@@ -313,7 +314,7 @@ def fit_settings(model: DamModel) -> dict[str, Any]:
     else:
         settings.update(
             order=model.order, output_form=model.output_form, truncation=model.truncation,
-            duration_cap=model.duration_cap, epsilon=model.epsilon,
+            duration_cap=model.duration_cap, epsilon=model.epsilon, hold_ends=model.hold_ends,
         )
     for key in ("sigma_bounds", "lead_bounds", "weight_bounds"):
         settings[key] = tuple(settings[key])
@@ -381,6 +382,7 @@ class _Problem:
             p.times, p.frame_offsets, self.cls, p.centre - lead, p.dur, p.dspan, p.instance_offsets,
             before, after, order=self.M, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
             normalised=self.normalised, targets=p.targets, channel_shared=shared, weight=weight,
+            hold_ends=bool(self.s["hold_ends"]),
         )
         solution = np.empty_like(rhs)
         for g in range(gram.shape[0]):
@@ -409,7 +411,7 @@ class _Problem:
             p.times, p.frame_offsets, self.cls, p.centre - lead, p.dur, p.dspan, p.instance_offsets,
             coef, before, after, rest, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
             normalised=self.normalised, targets=p.targets, want_lead=bool(self.s["learn_lead"]),
-            weight=weight, want_weight=True,
+            weight=weight, want_weight=True, hold_ends=bool(self.s["hold_ends"]),
         )
 
     def ridge_term(self, coef: np.ndarray) -> float:
@@ -636,6 +638,7 @@ def fit_dam(
         learn_weights (False), per_channel_weights (False), weight_bounds
         ((0.01, 100)) : fit the dominance weights ("weighted Gaussian
         dominance"), per class, or per class and channel; normalised form only.
+        hold_ends (False) : clamp the animeme's normalised time to [-1/2, 1/2].
         learn_lead (False), lead (0.0 s), lead_bounds ((-0.2, 0.2) s) : the
         lead time (fitted when learn_lead, else held at lead).
         min_frames (25) : frames a phoneme needs to get its own class.
@@ -740,6 +743,7 @@ def fit_dam(
         truncation=float(s["truncation"]),
         duration_cap=float(s["duration_cap"]),
         epsilon=float(s["epsilon"]),
+        hold_ends=bool(s["hold_ends"]),
         fallbacks=fallbacks,
         mean_durations=mean_durations(packed),
         metadata=meta,

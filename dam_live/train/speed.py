@@ -15,10 +15,14 @@ def default_data_path() -> Path:
 
 
 def measure_training_speed(
-    *, data: str | Path | None = None, quick: bool = False, channels: str = "mouth", **settings: Any
+    *,
+    data: str | Path | None = None,
+    quick: bool = False,
+    channels: str = "mouth",
+    recipe: str = "default_model",
+    **settings: Any,
 ) -> dict[str, Any]:
-    """Time loading a data set and fitting DAM on all of it, with the settings
-    the embedded default model was trained with (its recipe, on every utterance).
+    """Time loading a data set and fitting DAM on all of it.
 
     Parameters
     ----------
@@ -27,8 +31,11 @@ def measure_training_speed(
     quick : bool, default False
         Use the first 100 utterances only.
     channels : str, default "mouth"
+    recipe : {"default_model", "cli"}
+        The settings: those the embedded default model was trained with, or
+        the defaults of ``dam-live train`` (:data:`~dam_live.train.fit.FIT_DEFAULTS`).
     **settings
-        Passed to :func:`dam_live.train.fit.fit_dam`, over the default model's.
+        Passed to :func:`dam_live.train.fit.fit_dam`, over the recipe's.
 
     Returns
     -------
@@ -50,8 +57,10 @@ def measure_training_speed(
     from ..model import load_default_model
     from .fit import FIT_DEFAULTS, fit_dam, fit_settings
 
-    recipe = fit_settings(load_default_model())
-    recipe.update(settings)
+    if recipe not in ("default_model", "cli"):
+        raise ValueError(f"recipe must be 'default_model' or 'cli', got {recipe!r}")
+    chosen = fit_settings(load_default_model()) if recipe == "default_model" else dict(FIT_DEFAULTS)
+    chosen.update(settings)
 
     started = time.perf_counter()
     utterances, _ = load_dataset(path, limit=100 if quick else None)
@@ -59,7 +68,7 @@ def measure_training_speed(
     warm = time.perf_counter()
     fit_dam(utterances[:3], channels=channels, max_rounds=1, dominance_iterations=1, min_frames=1)
     warm_up = time.perf_counter() - warm
-    result = fit_dam(utterances, channels=channels, **recipe)
+    result = fit_dam(utterances, channels=channels, **chosen)
     info = result.info
     return {
         "data": str(path),
@@ -75,5 +84,6 @@ def measure_training_speed(
         "frames_per_second": round(info["n_frames"] / result.seconds, 1),
         "train_rmse": round(result.train_rmse, 6),
         "threads": numba.get_num_threads(),
-        "settings": {k: v for k, v in recipe.items() if FIT_DEFAULTS.get(k) != v},
+        "recipe": recipe,
+        "settings": {k: v for k, v in chosen.items() if FIT_DEFAULTS.get(k) != v},
     }

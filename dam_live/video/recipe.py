@@ -309,7 +309,9 @@ def from_videos(
     pairs = [folders["signals"] / f"{uid}.csv" for uid in train if (folders["signals"] / f"{uid}.csv").is_file()]
     utterances, report = load_dataset(pairs, skip_bad=True)
     say(f"training DAM on {len(utterances)} utterance(s), {keys.k} key-shape signals")
-    settings = dict(fit or {})
+    # A video gives seconds of speech, not the minutes of a capture session:
+    # the paper's symmetric spans (half the span parameters) unless asked.
+    settings = {"separate_spans": False, **(fit or {})}
     result = fit_dam(
         utterances,
         channels=list(keys.names),

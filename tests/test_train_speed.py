@@ -1,0 +1,26 @@
+"""The training-speed measurement behind ``dam-live bench --train``."""
+
+from __future__ import annotations
+
+import pytest
+
+from dam_live.train.speed import measure_training_speed
+
+
+def test_missing_data_is_reported_not_raised(tmp_path):
+    result = measure_training_speed(data=tmp_path / "nowhere")
+    assert "skipped" in result and "nowhere" in result["skipped"]
+
+
+def test_bad_recipe_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="recipe"):
+        measure_training_speed(data=tmp_path, recipe="fastest")
+
+
+def test_quick_measurement_on_the_shared_data(grid_dir):
+    result = measure_training_speed(data=grid_dir, quick=True, recipe="cli", max_rounds=2)
+    assert result["utterances"] == 100 and result["frames"] > 5000
+    assert result["recipe"] == "cli" and result["settings"] == {"max_rounds": 2}
+    assert result["fit_seconds"] > 0 and result["total_seconds"] >= result["fit_seconds"]
+    assert result["frames_per_second"] == pytest.approx(result["frames"] / result["fit_seconds"], rel=1e-2)
+    assert 0 < result["train_rmse"] < 0.1 and result["channels"] >= 20
