@@ -160,7 +160,7 @@ def bench_many_streams(
             kernels.evaluate_streams(
                 times, arr["count"], arr["cls"], arr["mu"], arr["dur"], arr["dspan"], arr["fade"], 0.15,
                 a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"], a["epsilon"],
-                a["reach"], a["normalised"], a["shared_span"], a["hold_ends"], a["rest"], out,
+                a["reach"], a["normalised"], a["shared_span"], a["hold_ends"], a["laplace"], a["rest"], out,
             )
 
     kernel_rate = _best_rate(run_kernel, ticks * n_streams)

@@ -18,7 +18,8 @@ channels):
 - ``normalised``: output form; ``shared_span``: every channel of a class
   has the same symmetric span, so one exp per instance serves all channels;
   ``hold_ends``: the animeme's normalised time is clamped to [-1/2, 1/2]
-  (it holds its end values outside the phoneme).
+  (it holds its end values outside the phoneme); ``laplace``: the
+  dominance is ``exp(-|dt| / span)`` instead of the Gaussian.
 
 Hot kernels carry explicit signatures, so they compile once at import (and
 come from the on-disk cache after the first run); :func:`warm_up` touches
@@ -37,12 +38,12 @@ __all__ = ["evaluate_block", "evaluate_streams", "warm_up"]
 _BLOCK_SIGNATURE = (
     "void(float64[::1], int32[::1], float64[::1], float64[::1], float64[::1], float64[::1], "
     "float64, float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64, float64, "
-    "float64, boolean, boolean, boolean, float64[::1], float64[:, ::1])"
+    "float64, boolean, boolean, boolean, boolean, float64[::1], float64[:, ::1])"
 )
 _STREAMS_SIGNATURE = (
     "void(float64[::1], int32[::1], int32[:, ::1], float64[:, ::1], float64[:, ::1], "
     "float64[:, ::1], float64[:, ::1], float64, float64[:, :, ::1], float64[:, ::1], "
-    "float64[:, ::1], float64[:, ::1], float64, float64, float64, boolean, boolean, boolean, "
+    "float64[:, ::1], float64[:, ::1], float64, float64, float64, boolean, boolean, boolean, boolean, "
     "float64[::1], float64[:, ::1])"
 )
 
@@ -60,8 +61,16 @@ def _fade_weight(t, fade_start, fade_length):
 
 
 @njit(cache=True, inline="always")
+def _dominance(dt, span, laplace):
+    """Unweighted dominance at dt from the centre: Gaussian, or exponential (Laplace)."""
+    if laplace:
+        return math.exp(-abs(dt) / span)
+    return math.exp(-(dt * dt) / (2.0 * span * span))
+
+
+@njit(cache=True, inline="always")
 def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, truncation,
-                shared_span, hold_ends, acc, numerator, denominator):
+                shared_span, hold_ends, laplace, acc, numerator, denominator):
     """Add one instance's dominance-weighted animeme at time t."""
     dt = t - mu
     n_coef = coef.shape[1]
@@ -81,7 +90,7 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
         for c in range(n_channels):
             acc[c] = acc[c] * u + coef[k, m, c]
     if shared_span:
-        e = math.exp(-(dt * dt) / (2.0 * span * span))
+        e = _dominance(dt, span, laplace)
         for c in range(n_channels):
             d = weight[k, c] * e
             numerator[c] += g * d * acc[c]
@@ -93,7 +102,7 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
             else:
                 span = span_after[k, c] * dspan
             if abs(dt) <= truncation * span:
-                d = weight[k, c] * math.exp(-(dt * dt) / (2.0 * span * span))
+                d = weight[k, c] * _dominance(dt, span, laplace)
                 numerator[c] += g * d * acc[c]
                 denominator[c] += d
 
@@ -109,7 +118,7 @@ def _finish(rest, numerator, denominator, epsilon, normalised, out_row):
 
 @njit(_BLOCK_SIGNATURE, cache=True)
 def evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_before, span_after, weight,
-                   truncation, epsilon, reach, normalised, shared_span, hold_ends, rest, out):
+                   truncation, epsilon, reach, normalised, shared_span, hold_ends, laplace, rest, out):
     """Frames at sorted *times* of one stream into out (T, C).
 
     Instances are sorted by centre; a moving lower pointer skips the ones
@@ -131,7 +140,7 @@ def evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_bef
         while j < n and mu[j] <= t + reach:
             g = _fade_weight(t, fade[j], fade_length)
             _accumulate(t, cls[j], mu[j], dur[j], dspan[j], g, coef, span_before, span_after,
-                        weight, truncation, shared_span, hold_ends, acc, numerator, denominator)
+                        weight, truncation, shared_span, hold_ends, laplace, acc, numerator, denominator)
             j += 1
         _finish(rest, numerator, denominator, epsilon, normalised, out[i])
 
@@ -139,7 +148,7 @@ def evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_bef
 @njit(_STREAMS_SIGNATURE, cache=True)
 def evaluate_streams(times, counts, cls, mu, dur, dspan, fade, fade_length, coef, span_before,
                      span_after, weight, truncation, epsilon, reach, normalised, shared_span, hold_ends,
-                     rest, out):
+                     laplace, rest, out):
     """One tick of many streams sharing one model: stream s at times[s] from
     its counts[s] instances (sorted by centre) in row s of the instance
     arrays, into out (S, C)."""
@@ -158,7 +167,8 @@ def evaluate_streams(times, counts, cls, mu, dur, dspan, fade, fade_length, coef
                 break  # sorted by centre: the rest are further ahead
             g = _fade_weight(t, fade[s, j], fade_length)
             _accumulate(t, cls[s, j], mu[s, j], dur[s, j], dspan[s, j], g, coef, span_before,
-                        span_after, weight, truncation, shared_span, hold_ends, acc, numerator, denominator)
+                        span_after, weight, truncation, shared_span, hold_ends, laplace, acc, numerator,
+                        denominator)
         _finish(rest, numerator, denominator, epsilon, normalised, out[s])
 
 
@@ -170,10 +180,10 @@ def warm_up() -> None:
     span = np.ones((1, 1))
     out = np.empty((1, 1))
     evaluate_block(one, cls, one, one, one, one, 0.1, coef, span, span, span, 3.0, 1e-4, 1.0,
-                   False, True, False, np.zeros(1), out)
+                   False, True, False, False, np.zeros(1), out)
     evaluate_streams(one, np.ones(1, np.int32), cls.reshape(1, 1), one.reshape(1, 1),
                      one.reshape(1, 1), one.reshape(1, 1), one.reshape(1, 1), 0.1, coef, span,
-                     span, span, 3.0, 1e-4, 1.0, True, False, False, np.zeros(1), out)
+                     span, span, 3.0, 1e-4, 1.0, True, False, False, False, np.zeros(1), out)
 
 
 # ---------------------------------------------------------------------------
@@ -289,8 +299,8 @@ def _cholesky_solve(a, b):
 
 @njit(cache=True)
 def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before,
-                    span_after, weight, order, truncation, epsilon, normalised, hold_ends, targets, gram, rhs,
-                    support):
+                    span_after, weight, order, truncation, epsilon, normalised, hold_ends, laplace, targets,
+                    gram, rhs, support):
     n_coef = order + 1
     n_channels = targets.shape[1]
     n_groups = gram.shape[0]
@@ -321,7 +331,7 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                         else:
                             span = span_after[k, g] * dspan[j]
                         if abs(dt) <= truncation * span:
-                            d = weight[k, g] * math.exp(-(dt * dt) / (2.0 * span * span))
+                            d = weight[k, g] * _dominance(dt, span, laplace)
                             dom[na] = d
                             uu[na] = min(max(dt / dur[j], -0.5), 0.5) if hold_ends else dt / dur[j]
                             kk[na] = k
@@ -354,7 +364,8 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
 
 @njit(cache=True, parallel=True)
 def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
-              weight, order, truncation, epsilon, normalised, hold_ends, targets, gram, rhs, n_chunks):
+              weight, order, truncation, epsilon, normalised, hold_ends, laplace, targets, gram, rhs,
+              n_chunks):
     """Add the DAM animeme-step normal equations to gram and rhs.
 
     Column 0 of the design is the rest pose (an intercept of ones); column
@@ -371,7 +382,7 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
     for c in prange(n_chunks):
         _dam_gram_chunk(bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan,
                         instance_offsets, span_before, span_after, weight, order, truncation, epsilon,
-                        normalised, hold_ends, targets, grams[c], rhss[c], support)
+                        normalised, hold_ends, laplace, targets, grams[c], rhss[c], support)
     for c in range(n_chunks):
         gram += grams[c]
         rhs += rhss[c]
@@ -380,7 +391,7 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
 @njit(cache=True)
 def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
                     span_before, span_after, weight, rest, truncation, epsilon, normalised, hold_ends,
-                    want_lead, targets, pred, grad_before, grad_after, grad_weight, support):
+                    laplace, want_lead, targets, pred, grad_before, grad_after, grad_weight, support):
     n_coef = coef.shape[1]
     n_channels = coef.shape[2]
     most = _max_instances(instance_offsets)
@@ -419,11 +430,12 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                     if span != last_span:
                         last_span = span
                         if abs(dt) <= truncation * span:
-                            last_d = math.exp(-(dt * dt) / (2.0 * span * span))
+                            last_d = _dominance(dt, span, laplace)
                         else:
                             last_d = 0.0
                     dom[na, c] = weight[k, c] * last_d
-                    ratio[na, c] = (dt * dt) / (span * span)
+                    # dlog(D)/dlog(sigma): dt^2 / span^2 (Gaussian), |dt| / span (Laplace)
+                    ratio[na, c] = abs(dt) / span if laplace else (dt * dt) / (span * span)
                     any_inside = any_inside or last_d > 0.0
                 if any_inside:
                     u = dt / dur[j]
@@ -489,8 +501,8 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
 
 @njit(cache=True, parallel=True)
 def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
-              span_after, weight, rest, truncation, epsilon, normalised, hold_ends, want_lead, targets,
-              pred, grad_before, grad_after, grad_weight, grad_lead, n_chunks):
+              span_after, weight, rest, truncation, epsilon, normalised, hold_ends, laplace, want_lead,
+              targets, pred, grad_before, grad_after, grad_weight, grad_lead, n_chunks):
     """Squared error of DAM against targets, its prediction and gradients.
 
     Returns sum (w - y)**2 and writes pred (T, C); adds dE/dlog(sigma) to
@@ -512,7 +524,7 @@ def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
         losses[c], leads[c] = _dam_loss_chunk(
             bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan, instance_offsets,
             coef, span_before, span_after, weight, rest, truncation, epsilon, normalised, hold_ends,
-            want_lead, targets, pred, befores[c], afters[c], weights[c], support)
+            laplace, want_lead, targets, pred, befores[c], afters[c], weights[c], support)
     loss = 0.0
     for c in range(n_chunks):
         grad_before += befores[c]
@@ -932,10 +944,11 @@ def cholesky_solve(a, b):
 
 def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
                    *, order, truncation, epsilon, normalised, targets, channel_shared, weight=None,
-                   hold_ends=False):
+                   hold_ends=False, laplace=False):
     """Normal equations of the DAM animeme step (see :func:`_dam_gram`);
     *weight* (K, C) are the dominance weights (default ones), *hold_ends*
-    clamps the normalised time to [-1/2, 1/2].
+    clamps the normalised time to [-1/2, 1/2], *laplace* makes the
+    dominance exponential.
 
     Returns
     -------
@@ -954,7 +967,7 @@ def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     rhs = np.zeros((n_params, targets.shape[1]))
     args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets,
             span_before, span_after, weight, int(order), float(truncation), float(epsilon),
-            bool(normalised), bool(hold_ends), targets, gram, rhs)
+            bool(normalised), bool(hold_ends), bool(laplace), targets, gram, rhs)
     if _serial(*targets.shape):
         _dam_gram_chunk(0, frame_offsets.shape[0] - 1, *args,
                         _class_support(span_before, span_after, float(truncation)))
@@ -965,10 +978,11 @@ def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
 
 def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
                    span_after, rest, *, truncation, epsilon, normalised, targets, want_lead=True,
-                   weight=None, want_weight=False, hold_ends=False):
+                   weight=None, want_weight=False, hold_ends=False, laplace=False):
     """DAM squared error, prediction and gradients (see :func:`_dam_loss`);
     *weight* (K, C) are the dominance weights (default ones), *hold_ends*
-    clamps the normalised time to [-1/2, 1/2].
+    clamps the normalised time to [-1/2, 1/2], *laplace* makes the
+    dominance exponential.
 
     Returns
     -------
@@ -991,8 +1005,8 @@ def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     grad_weight = np.zeros_like(grad_before)
     args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets, coef,
             span_before, span_after, weight, _f64(rest, 1), float(truncation), float(epsilon),
-            bool(normalised), bool(hold_ends), bool(want_lead), targets, pred, grad_before, grad_after,
-            grad_weight)
+            bool(normalised), bool(hold_ends), bool(laplace), bool(want_lead), targets, pred, grad_before,
+            grad_after, grad_weight)
     if _serial(*targets.shape):
         loss, lead = _dam_loss_chunk(0, frame_offsets.shape[0] - 1, *args,
                                      _class_support(span_before, span_after, float(truncation)))

@@ -13,6 +13,7 @@ A model file is JSON, human-readable and versioned. Format version 1::
       "sigma_after": null | same shape as sigma,          # carry-over span (optional)
       "weight": absent | [...K] or [[...C], ...K],         # dominance weight (optional)
       "hold_ends": absent | true,                         # clamp u to [-1/2, 1/2] (optional)
+      "dominance": absent | "gaussian" | "exponential",   # dominance shape (optional)
       "output_form": "sum" | "normalised",
       "truncation": 3.0,                                  # K_trunc, in spans
       "duration_cap": 0.3,                                # seconds
@@ -38,6 +39,10 @@ In the normalised form epsilon also anchors the output to the rest pose
 where the dominances thin out (before the first phoneme of an utterance,
 after the last); a tiny epsilon holds the nearest animeme until its
 truncation instead.
+
+With ``dominance = "exponential"`` D(t) = weight[k] * exp(-|t - mu| /
+(sigma * dspan)) instead: Cohen-Massaro's shape (heavier tails; it needs a
+larger truncation, 8 spans leave exp(-8) = 3e-4 at the edge).
 
 With ``hold_ends`` the animeme is evaluated at u clamped to [-1/2, 1/2]: it
 holds its end values outside its phoneme instead of extrapolating the
@@ -76,6 +81,7 @@ __all__ = [
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "OUTPUT_FORMS",
+    "DOMINANCE_SHAPES",
     "DEFAULT_MEAN_DURATION",
     "DamModel",
     "load_model",
@@ -87,6 +93,7 @@ __all__ = [
 FORMAT_NAME = "dam_live.model"
 FORMAT_VERSION = 1
 OUTPUT_FORMS = ("sum", "normalised")
+DOMINANCE_SHAPES = ("gaussian", "exponential")
 #: Duration used for a phoneme with no mean duration in the model (seconds).
 DEFAULT_MEAN_DURATION = 0.08
 _DEFAULT_MODEL_FILE = "default.json"
@@ -115,6 +122,7 @@ class DamModel:
     weight : np.ndarray or None [shape=(K,) or (K, C), positive]
         Dominance weight of each class; ``None`` means 1 everywhere.
     hold_ends : bool, clamp the normalised time u to [-1/2, 1/2] (default False)
+    dominance : {"gaussian", "exponential"}, the dominance shape (default gaussian)
     output_form : {"sum", "normalised"}
     truncation : float, spans beyond which an instance is ignored
     duration_cap : float, seconds, cap on the duration used for spans
@@ -140,6 +148,7 @@ class DamModel:
     sigma_after: np.ndarray | None = None
     weight: np.ndarray | None = None
     hold_ends: bool = False
+    dominance: str = "gaussian"
     fallbacks: Mapping[str, str] = field(default_factory=dict)
     mean_durations: Mapping[str, float] = field(default_factory=dict)
     metadata: Mapping[str, Any] = field(default_factory=dict)
@@ -218,6 +227,7 @@ class DamModel:
             # readable by dam_live versions that predate the field.
             **({} if self.weight is None else {"weight": self.weight.tolist()}),
             **({"hold_ends": True} if self.hold_ends else {}),
+            **({} if self.dominance == "gaussian" else {"dominance": self.dominance}),
             "output_form": self.output_form,
             "truncation": self.truncation,
             "duration_cap": self.duration_cap,
@@ -327,6 +337,8 @@ def _validate(model: DamModel) -> None:
     put("sigma", sigma)
     if model.sigma_after is not None:
         put("sigma_after", _array("sigma_after", model.sigma_after, sigma.shape, positive=True))
+    if model.dominance not in DOMINANCE_SHAPES:
+        raise ModelError(f"dominance: expected one of {DOMINANCE_SHAPES}, got {model.dominance!r}")
     if not isinstance(model.hold_ends, bool):
         raise ModelError(f"hold_ends: expected true or false, got {model.hold_ends!r}")
     if model.weight is not None:

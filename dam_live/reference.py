@@ -52,7 +52,11 @@ def evaluate_reference(
     span = np.where(dt <= 0, before[cls][None], after[cls][None]) * instances.dspan[None, :, None]
     inside = np.abs(dt) <= model.truncation * span
     weight = model.weight_array()[cls][None]  # (1, N, C)
-    dominance = np.where(inside, weight * np.exp(-(dt**2) / (2.0 * span**2)), 0.0)  # (T, N, C)
+    if model.dominance == "exponential":
+        shape = np.exp(-np.abs(dt) / span)
+    else:
+        shape = np.exp(-(dt**2) / (2.0 * span**2))
+    dominance = np.where(inside, weight * shape, 0.0)  # (T, N, C)
     u = dt / instances.dur[None, :, None]
     if model.hold_ends:
         u = np.clip(u, -0.5, 0.5)

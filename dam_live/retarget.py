@@ -459,6 +459,10 @@ class Retargeter:
     target_prefix : str, default ""
         Prepended to every target name in :attr:`targets` (e.g.
         ``"viseme_"`` for Ready Player Me visemes).
+    gain : float, default 1.0
+        Multiplies every output before the clamp: the "mouth sensitivity" of
+        VTuber tools, for a rig (or a model's training data) whose range
+        differs from the other's.
 
     Attributes
     ----------
@@ -481,6 +485,7 @@ class Retargeter:
     source_channels: Sequence[str]
     target: str | os.PathLike | RetargetPreset = "arkit"
     target_prefix: str = ""
+    gain: float = 1.0
     preset: RetargetPreset = field(init=False)
     targets: tuple[str, ...] = field(init=False)
     matrix: np.ndarray = field(init=False, repr=False)
@@ -490,9 +495,16 @@ class Retargeter:
 
     def __post_init__(self) -> None:
         self.source_channels = tuple(self.source_channels)
+        gain = self.gain
+        if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not (math.isfinite(gain) and 0 < gain <= 100):
+            raise ConfigError(f"gain must be a number in (0, 100], got {gain!r}")
+        self.gain = float(gain)
         self.preset = resolve_target(self.target, source_channels=self.source_channels)
         self.targets = tuple(f"{self.target_prefix}{t}" for t in self.preset.targets)
         self.matrix = _build_matrix(self.source_channels, self.preset)
+        if self.gain != 1.0:
+            self.matrix = self.matrix * self.gain
+            self.matrix.setflags(write=False)
         self.lo, self.hi = self.preset.clamp
         if self.preset.heuristic:
             logger.debug("retarget preset %r is a heuristic map", self.preset.name)

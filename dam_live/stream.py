@@ -346,7 +346,7 @@ class StreamingEvaluator:
         kernels.evaluate_block(
             times, s.cls[:n], s.mu[:n], s.dur[:n], s.dspan[:n], s.fade[:n], self.fade_length,
             a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"], a["epsilon"],
-            a["reach"], a["normalised"], a["shared_span"], a["hold_ends"], a["rest"], out,
+            a["reach"], a["normalised"], a["shared_span"], a["hold_ends"], a["laplace"], a["rest"], out,
         )
 
     def _advance(self, first: float, last: float) -> None:
@@ -512,6 +512,6 @@ class StreamBank:
         kernels.evaluate_streams(
             times, counts, arrays["cls"], arrays["mu"], arrays["dur"], arrays["dspan"], arrays["fade"],
             self.streams[0].fade_length, a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"],
-            a["epsilon"], a["reach"], a["normalised"], a["shared_span"], a["hold_ends"], a["rest"], self._out,
+            a["epsilon"], a["reach"], a["normalised"], a["shared_span"], a["hold_ends"], a["laplace"], a["rest"], self._out,
         )
         return self._out

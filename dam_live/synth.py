@@ -49,6 +49,7 @@ def model_kernel_args(model: DamModel) -> dict:
         "normalised": model.output_form == "normalised",
         "shared_span": shared,
         "hold_ends": bool(model.hold_ends),
+        "laplace": model.dominance == "exponential",
         "rest": np.array(model.rest_pose, dtype=np.float64),
     }
     object.__setattr__(model, "_kernel_args", args)
@@ -86,7 +87,7 @@ def evaluate_instances(
         np.ascontiguousarray(instances.dur), np.ascontiguousarray(instances.dspan),
         np.ascontiguousarray(instances.fade), float(fade_length), a["coef"], a["span_before"],
         a["span_after"], a["weight"], a["truncation"], a["epsilon"], a["reach"], a["normalised"],
-        a["shared_span"], a["hold_ends"], a["rest"], out,
+        a["shared_span"], a["hold_ends"], a["laplace"], a["rest"], out,
     )
     return out
 

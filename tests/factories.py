@@ -22,6 +22,7 @@ def random_model(
     truncation: float = 3.0,
     weighted: bool = False,
     hold_ends: bool = False,
+    dominance: str = "gaussian",
 ) -> DamModel:
     """A random valid model; *weighted* adds dominance weights of the spans' shape."""
     classes = ["sil", *rng.choice(PHONEMES[1:], size=n_classes - 1, replace=False).tolist()]
@@ -45,6 +46,8 @@ def random_model(
     # Drawn last, so unweighted models stay what they were for a given seed.
     if weighted:
         model = model.replace(weight=np.exp(rng.normal(0.0, 1.0, shape)))
+    if dominance != "gaussian":
+        model = model.replace(dominance=dominance)
     return model.replace(hold_ends=True) if hold_ends else model
 
 

@@ -20,6 +20,8 @@ CASES = [
     dict(output_form="normalised", weighted=True),
     dict(output_form="normalised", per_channel=True, asymmetric=True, weighted=True, hold_ends=True),
     dict(output_form="sum", hold_ends=True),
+    dict(output_form="normalised", dominance="exponential", weighted=True, truncation=8.0),
+    dict(output_form="sum", per_channel=True, asymmetric=True, dominance="exponential"),
 ]
 
 
@@ -49,7 +51,7 @@ def test_block_kernel_fades_like_reference(rng):
     )
 
 
-@pytest.mark.parametrize("case", CASES[:4] + CASES[-3:])
+@pytest.mark.parametrize("case", CASES[:4] + CASES[-5:])
 def test_many_streams_kernel_equals_reference(rng, case):
     model = random_model(rng, n_channels=7, **case)
     n_streams, capacity = 9, 48
@@ -72,7 +74,7 @@ def test_many_streams_kernel_equals_reference(rng, case):
     kernels.evaluate_streams(
         times, counts, cls, arrays["mu"], arrays["dur"], arrays["dspan"], arrays["fade"], 0.1,
         a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"], a["epsilon"], a["reach"], a["normalised"],
-        a["shared_span"], a["hold_ends"], a["rest"], out,
+        a["shared_span"], a["hold_ends"], a["laplace"], a["rest"], out,
     )
     np.testing.assert_allclose(out, expected, atol=1e-9)
 

@@ -253,6 +253,52 @@ def test_held_ends_gram_loss_and_lead_gradient(rng):
     assert coef_flat @ gram[0] @ coef_flat == pytest.approx(float(fitted @ fitted), rel=1e-9)
 
 
+def test_exponential_dominance_gram_loss_and_gradients(rng):
+    p = _packed(rng)
+    coef = rng.normal(0, 0.3, (K, M + 1, C))
+    rest = rng.uniform(0, 0.2, C)
+    before, after = rng.uniform(0.3, 1.0, (K, C)), rng.uniform(0.3, 1.0, (K, C))
+    weight = np.exp(rng.normal(0, 0.5, (K, C)))
+    y = rng.normal(0, 0.3, (p["times"].size, C))
+
+    def loss(b, a, shift, truncation=60.0):
+        return kernels.train_dam_loss(
+            p["times"], p["frame_offsets"], p["cls"], p["mu"] - shift, p["dur"], p["dspan"],
+            p["instance_offsets"], coef, b, a, rest, truncation=truncation, epsilon=1e-4,
+            normalised=True, targets=y, weight=weight, laplace=True,
+        )
+
+    _, pred, *_ = loss(before, after, 0.0, truncation=8.0)
+    model = _model(coef, rest, before, after, normalised=True, truncation=8.0).replace(
+        weight=weight, dominance="exponential"
+    )
+    for f, j in _utterances(p):
+        n = j.stop - j.start
+        instances = Instances(p["cls"][j], p["mu"][j], p["dur"][j], p["dspan"][j], np.full(n, np.inf))
+        np.testing.assert_allclose(pred[f], evaluate_reference(model, instances, p["times"][f]), atol=1e-12)
+    lead, h = 0.013, 1e-6
+    _, _, grad_before, grad_after, grad_lead = loss(before, after, lead)
+    for k, c in [(0, 0), (1, 2), (3, 1)]:
+        e = np.zeros((K, C))
+        e[k, c] = h
+        numeric_b = (loss(before * np.exp(e), after, lead)[0] - loss(before * np.exp(-e), after, lead)[0]) / (2 * h)
+        numeric_a = (loss(before, after * np.exp(e), lead)[0] - loss(before, after * np.exp(-e), lead)[0]) / (2 * h)
+        assert grad_before[k, c] == pytest.approx(numeric_b, rel=1e-5, abs=1e-6)
+        assert grad_after[k, c] == pytest.approx(numeric_a, rel=1e-5, abs=1e-6)
+    numeric_lead = (loss(before, after, lead + h)[0] - loss(before, after, lead - h)[0]) / (2 * h)
+    assert grad_lead == pytest.approx(numeric_lead, rel=1e-5, abs=1e-6)
+    # The design matrix reproduces the prediction: a^T G a = |Phi a|^2 per channel.
+    gram, _ = kernels.train_dam_gram(
+        p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
+        before, after, order=M, truncation=8.0, epsilon=1e-4, normalised=True, targets=y,
+        channel_shared=False, weight=weight, laplace=True,
+    )
+    for c in range(C):
+        a = np.concatenate([[0.0], coef[:, :, c].ravel()])
+        offset = pred[:, c] - rest[c]
+        assert a @ gram[c] @ a == pytest.approx(float(offset @ offset), rel=1e-9)
+
+
 def _cm_reference(p, alpha, theta_back, theta_fwd, offset, target, power):
     pred = np.zeros((p["times"].size, C))
     for f, j in _utterances(p):

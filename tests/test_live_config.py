@@ -93,6 +93,8 @@ def test_config_file_with_relative_paths(tmp_path):
         ({"streams": [{"outputs": [{"type": "vmc", "address": "x:0"}]}]}, "port"),
         ({"streams": [{"outputs": [{"type": "ws", "port": 1}]}]}, "unknown key"),
         ({"streams": [{"offset": "late"}]}, "number"),
+        ({"streams": [{"gain": 0}]}, "gain"),
+        ({"streams": [{"gain": "loud"}]}, "gain"),
         ({"fps": 0, "streams": [{}]}, "fps"),
         ({"limits": {"max_clients": 1.5}, "streams": [{}]}, "integer"),
         ({"limits": {"speed": 1}, "streams": [{}]}, "unknown key"),

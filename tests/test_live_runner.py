@@ -121,6 +121,19 @@ def test_utterance_times_are_relative_and_acked(model):
     assert jaws[times < 0.45].max() < 1e-6
 
 
+def test_gain_multiplies_the_retargeted_weights(model):
+    outs = [CollectingOutput(), CollectingOutput()]
+    runner = LiveRunner(
+        [StreamSpec("a", model, outputs=[outs[0]]), StreamSpec("b", model, outputs=[outs[1]], gain=1.5)], t0=0.0
+    )
+    for name in ("a", "b"):
+        runner.handle_text(batch(stream=name), now=0.0)
+    run_ticks(runner, 0, 40)
+    a, b = jaw(outs[0]), jaw(outs[1])
+    assert a.max() > 0.3
+    np.testing.assert_allclose(b, np.minimum(1.5 * a, 1.0), atol=1e-12)
+
+
 def test_offset_delays_the_mouth(model):
     outs = [CollectingOutput(), CollectingOutput()]
     runner = LiveRunner([StreamSpec("a", model, outputs=[outs[0]]), StreamSpec("b", model, outputs=[outs[1]])], t0=0.0)

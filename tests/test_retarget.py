@@ -90,6 +90,16 @@ def test_values_are_clamped():
     assert out[ARKIT_NAMES.index("MouthClose")] == 0.0
 
 
+def test_gain_scales_before_the_clamp_and_is_validated():
+    r = Retargeter(["JawOpen", "MouthClose"], "arkit", gain=2.0)
+    out = r.apply(np.array([0.3, 0.7]))
+    assert out[ARKIT_NAMES.index("JawOpen")] == pytest.approx(0.6)
+    assert out[ARKIT_NAMES.index("MouthClose")] == 1.0  # 1.4 clamped
+    for bad in (0.0, -1.0, float("nan"), 1e9, "2", True):
+        with pytest.raises(ConfigError, match="gain"):
+            Retargeter(["JawOpen"], "arkit", gain=bad)
+
+
 def test_apply_is_clipped_matrix_product(rng):
     r = Retargeter(MOUTH, "oculus")
     x = rng.uniform(-0.5, 1.5, len(MOUTH))

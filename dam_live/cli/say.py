@@ -65,6 +65,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--model", metavar="FILE", help="model file (default: the embedded model)")
     parser.add_argument("--retarget", default="arkit", metavar="PRESET|FILE", help="rig mapping (default: arkit)")
     parser.add_argument(
+        "--gain", type=float, default=1.0, metavar="G",
+        help="multiply the weights before the clamp (mouth sensitivity; default 1)",
+    )
+    parser.add_argument(
         "--lookahead", type=float, default=0.1, metavar="S",
         help="seconds the phonemes are known before the mouth shows them (default: 0.1)",
     )
@@ -196,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
     barge_in = _BargeIn(lambda: None)  # its handler is set once the server runs
     outputs.append(barge_in)
-    spec = StreamSpec("say", model, retarget=args.retarget, outputs=outputs)
+    spec = StreamSpec("say", model, retarget=args.retarget, outputs=outputs, gain=args.gain)
     kernels.warm_up()
     return asyncio.run(_say(args, speech, spec, ws_address, local_audio=local_audio, ws_audio=ws_audio,
                             barge_in=barge_in))

@@ -64,6 +64,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--retarget", metavar="PRESET|FILE",
         help="rig mapping of the default stream: arkit, arkit_camel, vrm0, vrm1, oculus, vrchat or a mapping file",
     )
+    parser.add_argument(
+        "--gain", type=float, metavar="G",
+        help="multiply the default stream's weights before the clamp (mouth sensitivity; default 1; "
+        "the embedded GRID-trained model opens the jaw to about 0.4, try 1.5-2 for a livelier rig)",
+    )
     parser.add_argument("--stream", default="main", metavar="NAME", help='name of the default stream (default: "main")')
     safety = parser.add_argument_group("limits")
     safety.add_argument("--token", help="shared secret WebSocket clients must send (or env DAM_LIVE_TOKEN)")
@@ -97,6 +102,10 @@ def build(args: argparse.Namespace):
             first.retarget = args.retarget or first.retarget
     else:
         config = ServeConfig(streams=[StreamConfig(args.stream, args.model or "default", args.retarget or "arkit")])
+    if args.gain is not None:
+        if not 0 < args.gain <= 100:
+            raise ConfigError(f"--gain must be in (0, 100], got {args.gain}")
+        config.streams[0].gain = args.gain
     if args.fps is not None:
         config.fps = args.fps
     if args.lookahead is not None:

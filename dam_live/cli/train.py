@@ -34,7 +34,7 @@ DEFAULTS = {
     "order": 3, "output_form": "normalised", "ridge": 1.0, "truncation": 3.0, "duration_cap": 0.3,
     "lead": 0.0, "min_frames": 25, "max_rounds": 30, "tolerance": 1e-5, "significant_digits": 7,
     "separate_spans": True, "per_channel_spans": False, "learn_lead": False,
-    "learn_weights": False, "per_channel_weights": False, "hold_ends": False,
+    "learn_weights": False, "per_channel_weights": False, "hold_ends": False, "dominance": "gaussian",
 }
 
 
@@ -84,6 +84,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--weights", choices=("none", "class", "channel"), default="none",
         help="fit dominance weights (the seed's 'weighted Gaussian dominance'): one per class, or one "
         "per class and channel (about ten times the fit time); normalised form only (default: none)",
+    )
+    parser.add_argument(
+        "--dominance", choices=("gaussian", "exponential"), default=D["dominance"],
+        help="dominance shape: the paper's Gaussian, or exp(-|t - mu| / span) as Cohen-Massaro "
+        "(give it --truncation 8) (default: gaussian)",
     )
     parser.add_argument(
         "--hold-ends", action="store_true",
@@ -160,6 +165,7 @@ def run(args: argparse.Namespace) -> int:
         learn_weights=args.weights == "class",
         per_channel_weights=args.weights == "channel",
         hold_ends=args.hold_ends,
+        dominance=args.dominance,
         lead=args.lead,
         min_frames=args.min_frames,
         max_rounds=args.max_rounds,

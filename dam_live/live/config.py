@@ -26,7 +26,8 @@ Every key but ``streams`` is optional (the command line overrides them).
 ``retarget`` a preset (``arkit``, ``arkit_camel``, ``vrm0``, ``vrm1``,
 ``oculus``, ``vrchat``) or a mapping file; relative paths are relative to
 the config file. Streams naming the same model file share one evaluation
-bank. Output types and their keys:
+bank. ``gain`` (default 1) multiplies a stream's retargeted weights before
+the clamp (mouth sensitivity). Output types and their keys:
 
 - ``vmc``: ``address`` (default 127.0.0.1:39539), ``bundled`` (true),
   ``retarget`` (default: the stream's).
@@ -71,7 +72,7 @@ OUTPUT_TYPES = ("vmc", "vrchat", "livelink", "ws")
 DEFAULT_PORTS = {"vmc": 39539, "vrchat": 9000, "livelink": 11111, "ws": 8765, "osc_in": 9100}
 _TOP_KEYS = {"fps", "lookahead", "ws", "token", "osc_in", "limits", "streams"}
 _LIMIT_KEYS = {"max_message_bytes", "max_events", "events_per_second", "messages_per_second", "max_clients"}
-_STREAM_KEYS = {"name", "model", "retarget", "target_prefix", "offset", "outputs"}
+_STREAM_KEYS = {"name", "model", "retarget", "target_prefix", "offset", "gain", "outputs"}
 _OUTPUT_KEYS = {
     "vmc": {"type", "address", "host", "port", "bundled", "retarget"},
     "vrchat": {"type", "address", "host", "port", "prefix", "retarget"},
@@ -144,6 +145,7 @@ class StreamConfig:
     retarget: str = "arkit"
     target_prefix: str = ""
     offset: float = 0.0
+    gain: float = 1.0
     outputs: list[OutputConfig] = field(default_factory=list)
 
 
@@ -249,7 +251,10 @@ def config_from_dict(data: Any, *, where: str = "config", base: Path | None = No
             retarget=_resolve(retarget, base) if _looks_like_file(retarget) else retarget,
             target_prefix=str(item.get("target_prefix", "")),
             offset=_number(item.get("offset", 0.0), f"{at}.offset"),
+            gain=_number(item.get("gain", 1.0), f"{at}.gain"),
         )
+        if not 0 < stream.gain <= 100:
+            raise ConfigError(f"{at}.gain: expected a number in (0, 100], got {stream.gain!r}")
         outputs = item.get("outputs", [])
         if not isinstance(outputs, list):
             raise ConfigError(f"{at}.outputs: expected a list")
@@ -352,7 +357,7 @@ def build_stream_specs(config: ServeConfig, *, fps: float = 60.0, ws_output: Any
                 outputs.append(build_output(out, fps=fps))
         specs.append(
             StreamSpec(stream.name, models[key], retarget=stream.retarget, target_prefix=stream.target_prefix,
-                       outputs=outputs, offset=stream.offset)
+                       outputs=outputs, offset=stream.offset, gain=stream.gain)
         )
     return specs
 

@@ -136,6 +136,9 @@ class StreamSpec:
         Where this stream's frames go.
     offset : float, default 0.0
         Initial sync offset, seconds (positive delays the mouth).
+    gain : float, default 1.0
+        Multiplies the retargeted weights before the clamp (mouth
+        sensitivity); outputs asking for raw model channels ignore it.
     """
 
     name: str
@@ -144,6 +147,7 @@ class StreamSpec:
     target_prefix: str = ""
     outputs: list = field(default_factory=list)
     offset: float = 0.0
+    gain: float = 1.0
 
 
 class StreamFrame(NamedTuple):
@@ -749,7 +753,7 @@ class LiveRunner:
                         by_key[key] = _Target(None, tuple(channels))
                     else:
                         prefix = spec.target_prefix if target is spec.retarget else ""
-                        retargeter = Retargeter(channels, target, target_prefix=prefix)
+                        retargeter = Retargeter(channels, target, target_prefix=prefix, gain=spec.gain)
                         by_key[key] = _Target(retargeter, retargeter.targets)
                 by_key[key].outputs.append(output)
             stream.targets = list(by_key.values())

@@ -82,6 +82,7 @@ FIT_DEFAULTS: dict[str, Any] = {
     "per_channel_weights": False,
     "weight_bounds": (0.01, 100.0),
     "hold_ends": False,
+    "dominance": "gaussian",
     "lead": 0.0,
     "lead_bounds": (-0.2, 0.2),
     "min_frames": 25,
@@ -315,6 +316,7 @@ def fit_settings(model: DamModel) -> dict[str, Any]:
         settings.update(
             order=model.order, output_form=model.output_form, truncation=model.truncation,
             duration_cap=model.duration_cap, epsilon=model.epsilon, hold_ends=model.hold_ends,
+            dominance=model.dominance,
         )
     for key in ("sigma_bounds", "lead_bounds", "weight_bounds"):
         settings[key] = tuple(settings[key])
@@ -329,6 +331,8 @@ def _check_settings(s: Mapping[str, Any]) -> None:
         raise bad("order", "expected an integer 0-12")
     if s["output_form"] not in OUTPUT_FORMS:
         raise bad("output_form", f"expected one of {OUTPUT_FORMS}")
+    if s["dominance"] not in ("gaussian", "exponential"):
+        raise bad("dominance", "expected 'gaussian' or 'exponential'")
     for name in ("truncation", "duration_cap", "epsilon", "sigma_init", "tolerance"):
         if not (isinstance(s[name], (int, float)) and math.isfinite(s[name]) and s[name] > 0):
             raise bad(name, "expected a finite number > 0")
@@ -382,7 +386,7 @@ class _Problem:
             p.times, p.frame_offsets, self.cls, p.centre - lead, p.dur, p.dspan, p.instance_offsets,
             before, after, order=self.M, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
             normalised=self.normalised, targets=p.targets, channel_shared=shared, weight=weight,
-            hold_ends=bool(self.s["hold_ends"]),
+            hold_ends=bool(self.s["hold_ends"]), laplace=self.s["dominance"] == "exponential",
         )
         solution = np.empty_like(rhs)
         for g in range(gram.shape[0]):
@@ -412,6 +416,7 @@ class _Problem:
             coef, before, after, rest, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
             normalised=self.normalised, targets=p.targets, want_lead=bool(self.s["learn_lead"]),
             weight=weight, want_weight=True, hold_ends=bool(self.s["hold_ends"]),
+            laplace=self.s["dominance"] == "exponential",
         )
 
     def ridge_term(self, coef: np.ndarray) -> float:
@@ -639,6 +644,8 @@ def fit_dam(
         ((0.01, 100)) : fit the dominance weights ("weighted Gaussian
         dominance"), per class, or per class and channel; normalised form only.
         hold_ends (False) : clamp the animeme's normalised time to [-1/2, 1/2].
+        dominance ("gaussian") : or "exponential" (Cohen-Massaro's shape; use
+        a larger truncation, e.g. 8).
         learn_lead (False), lead (0.0 s), lead_bounds ((-0.2, 0.2) s) : the
         lead time (fitted when learn_lead, else held at lead).
         min_frames (25) : frames a phoneme needs to get its own class.
@@ -744,6 +751,7 @@ def fit_dam(
         duration_cap=float(s["duration_cap"]),
         epsilon=float(s["epsilon"]),
         hold_ends=bool(s["hold_ends"]),
+        dominance=s["dominance"],
         fallbacks=fallbacks,
         mean_durations=mean_durations(packed),
         metadata=meta,
