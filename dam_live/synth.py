@@ -182,6 +182,7 @@ def text_to_events(
     rate: float = 1.0,
     lead_silence: float = 0.2,
     pause: float = 0.25,
+    trail_silence: float = 0.5,
 ) -> list[PhonemeEvent]:
     """Phoneme events for *text*, from the CMU dictionary and the model's mean durations.
 
@@ -195,8 +196,9 @@ def text_to_events(
         Seconds of the first event.
     rate : float
         Speaking rate multiplier (2.0 speaks twice as fast).
-    lead_silence, pause : float
-        Seconds of silence at the start and end, and at punctuation.
+    lead_silence, pause, trail_silence : float
+        Seconds of silence at the start, at punctuation, and at least at the
+        end (the mouth eases to rest through it).
 
     Words missing from the dictionary are spelled letter by letter (logged).
     """
@@ -222,6 +224,8 @@ def text_to_events(
             continue
         events.append(PhonemeEvent(phoneme, t, t + duration))
         t += duration
-    if events[-1].phoneme != SILENCE:
-        events.append(PhonemeEvent(SILENCE, t, t + lead_silence))
+    if events[-1].phoneme == SILENCE:
+        last = events.pop()
+        t = last.start
+    events.append(PhonemeEvent(SILENCE, t, t + trail_silence))
     return events

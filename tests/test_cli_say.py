@@ -128,7 +128,8 @@ def test_say_without_outputs_shows_frames_on_stdout():
     assert all("JawOpen" in line for line in lines)
     assert any(" AE " in line for line in lines)
     opened = [float(re.search(r"JawOpen #* *([0-9.]+)", line).group(1)) for line in lines]
-    assert max(opened) > 0.3
+    # The GRID-trained default opens the jaw within its data's range (0.25 on "map", rest 0.02).
+    assert max(opened) > 0.2
 
 
 def test_say_nothing_is_a_clean_error():

@@ -30,7 +30,10 @@ def test_events_are_monotonic_and_cover_the_audio():
     assert np.abs(speech.pcm).max() > 1000  # not silence
     events = speech.events
     assert events[0].start == 0.0
-    assert events[-1].end == pytest.approx(speech.duration)
+    # The events end with silence lasting past the audio: the mouth rests after speaking.
+    spoken_end = max(e.end for e in events if e.phoneme != "sil")
+    assert events[-1].phoneme == "sil" and events[-1].start == pytest.approx(spoken_end)
+    assert events[-1].end >= max(speech.duration, spoken_end + 0.5) - 1e-9
     for before, after in zip(events, events[1:]):
         assert after.start == pytest.approx(before.end)  # contiguous
         assert after.end > after.start

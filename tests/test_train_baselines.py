@@ -165,3 +165,34 @@ def test_baselines_reject_missing_channels(rng):
     utterances = _skeletons(rng, 2)
     with pytest.raises(TrainingError, match="not in the data"):
         fit_static(utterances, channels="JawOpen,MouthSmileLeft")
+
+
+def test_saved_baselines_load_back_and_predict_the_same(rng, tmp_path):
+    from dam_live.errors import TrainingError
+    from dam_live.train.baselines import load_baselines, save_baselines
+
+    cm = CohenMassaro(
+        CHANNELS, CLASSES, FALLBACKS,
+        alpha=rng.uniform(0.5, 2.0, (K, C)), theta_back=rng.uniform(8, 30, (K, C)),
+        theta_fwd=rng.uniform(8, 30, (K, C)), offset=rng.uniform(-0.03, 0.03, (K, C)),
+        target=rng.uniform(0.0, 0.6, (K, C)), info={"iterations": 3},
+    )
+    mmm = MMM(CHANNELS, CLASSES, FALLBACKS, means=rng.uniform(0, 0.6, (K, C)),
+              precision=rng.uniform(20, 80, (K, C)), smoothing=np.array([100.0, 10.0]), order=1,
+              weighting="duration")
+    utterances = _generated(_skeletons(rng, 3), cm)
+    models = {"cohen_massaro": cm, "mmm": mmm, "static": fit_static(utterances, channels=CHANNELS, classes=CLASSES),
+              "mean_pose": fit_mean_pose(utterances, channels=CHANNELS)}
+    path = tmp_path / "b.npz"
+    save_baselines(path, models, train_uids=["b", "a"])
+    loaded, uids = load_baselines(path)
+    assert uids == ["a", "b"] and set(loaded) == set(models)
+    assert loaded["mmm"].order == 1 and loaded["mmm"].weighting == "duration"
+    assert loaded["cohen_massaro"].info == {"iterations": 3}
+    for name, model in models.items():
+        np.testing.assert_array_equal(loaded[name].predict(utterances[0]), model.predict(utterances[0]))
+    (tmp_path / "junk.npz").write_bytes(b"not a zip file")
+    with pytest.raises(TrainingError, match="not a dam_live baselines file"):
+        load_baselines(tmp_path / "junk.npz")
+    with pytest.raises(TrainingError, match="no such baselines file"):
+        load_baselines(tmp_path / "missing.npz")

@@ -160,3 +160,25 @@ def test_a_model_trained_on_the_split_training_part_is_scored_as_is(rng):
         score_predictions([predict_offline(model, u, CHANNELS) for u in report["_test"]],
                           [u.values for u in report["_test"]], CHANNELS)["rmse"]
     )
+
+
+def test_baselines_file_is_written_then_reused_and_refitted_when_stale(rng, tmp_path):
+    truth = _model(rng)
+    utterances = _utterances(rng, truth, 24)
+    fit_settings = {"training": {"settings": {"order": 1, "max_rounds": 2, "min_frames": 5}}}
+    given = _model(rng, metadata=fit_settings)
+    path = tmp_path / "baselines.npz"
+    lines: list[str] = []
+    first = evaluate(utterances, model=given, baselines_file=path, log=lines.append)
+    assert path.is_file() and any("saved the fitted baselines" in line for line in lines)
+    lines.clear()
+    second = evaluate(utterances, model=given, baselines_file=path, log=lines.append)
+    assert any("reusing the baselines" in line for line in lines)
+    assert not any("fitting the baselines" in line for line in lines)
+    for name in ("cohen_massaro", "mmm", "static", "mean_pose"):
+        assert second[name]["rmse"] == first[name]["rmse"]
+    # Other training utterances: the file is stale, so the baselines are fitted again.
+    lines.clear()
+    evaluate(utterances[:20], model=given, baselines_file=path, log=lines.append)
+    assert any("fitted on other training utterances" in line for line in lines)
+    assert any("fitting the baselines" in line for line in lines)

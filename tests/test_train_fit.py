@@ -129,6 +129,21 @@ def test_dominance_weights_are_recovered(rng):
     assert unweighted.weight is None and result.train_rmse < 0.2 * unweighted.metadata["training"]["train_rmse"]
 
 
+def test_fixed_rest_is_the_silence_pose_and_the_fit_still_matches(rng):
+    true = _true_model(rng, form="normalised")
+    utterances = _utterances(rng, true, n=8)
+    fitted = _fit(utterances, true, fix_rest=True).model
+    silence = np.concatenate([
+        u.values[[any(e.phoneme == "sil" and e.start <= t < e.end for e in u.events) for t in u.times]]
+        for u in utterances
+    ])
+    np.testing.assert_allclose(fitted.rest_pose, silence.mean(axis=0), atol=1e-12)
+    assert fitted.metadata["training"]["settings"]["fix_rest"] is True
+    # The animemes absorb the fixed rest: the outputs still match the data.
+    for u in utterances[:2]:
+        np.testing.assert_allclose(synthesize(fitted, u.events, u.times), u.values, atol=2e-3)
+
+
 def test_weights_need_the_normalised_form(rng):
     true = _true_model(rng)
     with pytest.raises(TrainingError, match="normalised"):

@@ -298,7 +298,8 @@ async def _say(args: argparse.Namespace, speech, spec, ws_address, *, local_audi
         if local_audio:
             delay = max(0.0, start + runner.lookahead - runner.stream_time(clock.now()))
             state["playing"] = loop.call_later(delay, lambda: play_pcm(speech.pcm, speech.sample_rate) and None)
-        end = start + speech.duration + runner.lookahead + 0.3
+        # The events end with a silence past the audio (the mouth closing).
+        end = start + max(speech.duration, speech.events[-1].end) + runner.lookahead + 0.3
         server.on_tick = lambda result: feed()
         await server.run(until=lambda: runner.stream_time(clock.now()) >= end)
     finally:

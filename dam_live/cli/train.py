@@ -24,6 +24,9 @@ can be scored honestly on them afterwards.
 examples:
   dam-live train ../shared/data/grid-s1 --channels mouth --out model.json
   dam-live train caps/ --channels JawOpen,MouthClose,MouthPucker --form normalised --out m.json
+  # the embedded default model (dam_live/models/MODEL_CARD.md has the full recipe):
+  dam-live train ../shared/data/grid-s1 --channels mouth --weights channel \
+      --dominance exponential --truncation 8 --holdout 0.2 --out default.json
 """
 
 
@@ -35,6 +38,7 @@ DEFAULTS = {
     "lead": 0.0, "min_frames": 25, "max_rounds": 30, "tolerance": 1e-5, "significant_digits": 7,
     "separate_spans": True, "per_channel_spans": False, "learn_lead": False,
     "learn_weights": False, "per_channel_weights": False, "hold_ends": False, "dominance": "gaussian",
+    "fix_rest": False,
 }
 
 
@@ -89,6 +93,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--dominance", choices=("gaussian", "exponential"), default=D["dominance"],
         help="dominance shape: the paper's Gaussian, or exp(-|t - mu| / span) as Cohen-Massaro "
         "(give it --truncation 8) (default: gaussian)",
+    )
+    parser.add_argument(
+        "--fix-rest", action="store_true",
+        help="rest pose = the mean recorded pose of the silence frames (not fitted): the face an idle "
+        "stream shows",
     )
     parser.add_argument(
         "--hold-ends", action="store_true",
@@ -166,6 +175,7 @@ def run(args: argparse.Namespace) -> int:
         per_channel_weights=args.weights == "channel",
         hold_ends=args.hold_ends,
         dominance=args.dominance,
+        fix_rest=args.fix_rest,
         lead=args.lead,
         min_frames=args.min_frames,
         max_rounds=args.max_rounds,

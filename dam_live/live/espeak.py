@@ -313,8 +313,16 @@ def speak(
     return Speech(text, pcm, sample_rate, events, words, raw, mapper.unknown_total)
 
 
+#: Seconds of silence the events end with after the last phoneme (past the
+#: audio's end if need be): a trained normalised model eases the mouth to its
+#: rest pose through a silence instance, as at the end of its training
+#: utterances, instead of holding the last pose until its truncation edge.
+TRAILING_SILENCE = 0.5
+
+
 def _timed_events(onsets: list[tuple[float, list[str]]], duration: float) -> list[PhonemeEvent]:
-    """Phoneme onsets to contiguous events covering [0, duration]."""
+    """Phoneme onsets to contiguous events covering [0, duration], ending
+    with at least :data:`TRAILING_SILENCE` seconds of silence."""
     if not onsets or onsets[0][0] > 0.0:
         onsets = [(0.0, [SILENCE])] + onsets
     events: list[PhonemeEvent] = []
@@ -330,6 +338,12 @@ def _timed_events(onsets: list[tuple[float, list[str]]], duration: float) -> lis
                 events[-1] = PhonemeEvent(SILENCE, events[-1].start, b)  # merge pauses
             else:
                 events.append(PhonemeEvent(phone, a, b))
+    if events and events[-1].phoneme == SILENCE:
+        last = events.pop()
+        speech_end = last.start
+    else:
+        speech_end = events[-1].end if events else 0.0
+    events.append(PhonemeEvent(SILENCE, speech_end, max(duration, speech_end + TRAILING_SILENCE)))
     return events
 
 

@@ -83,6 +83,7 @@ FIT_DEFAULTS: dict[str, Any] = {
     "weight_bounds": (0.01, 100.0),
     "hold_ends": False,
     "dominance": "gaussian",
+    "fix_rest": False,
     "lead": 0.0,
     "lead_bounds": (-0.2, 0.2),
     "min_frames": 25,
@@ -371,6 +372,15 @@ class _Problem:
         self.normalised = s["output_form"] == "normalised"
         self.penalty = np.full(1 + self.K * (self.M + 1), float(s["ridge"]))
         self.penalty[0] = 0.0  # the rest pose is not penalised
+        self.fixed_rest = None
+        if s["fix_rest"]:
+            # In the normalised form the rest pose only shows where every
+            # dominance has faded, which long-reaching dominances make rare in
+            # the data: fix it to the recorded face in silence instead.
+            silent = packed.frame_phoneme == _PHONEME_INDEX["sil"]
+            if not np.any(silent):
+                raise TrainingError("fix_rest needs frames labelled silence (sil) in the data")
+            self.fixed_rest = packed.targets[silent].mean(axis=0)
 
     # spans: (K, C) arrays before/after, lead: seconds
     def animeme_step(
@@ -398,7 +408,16 @@ class _Problem:
             try:
                 # The system is symmetric positive definite; the numba Cholesky stays
                 # fast where a threaded LAPACK stalls on busy cores.
-                solution[:, columns] = kernels.cholesky_solve(system, rhs[:, columns])
+                if self.fixed_rest is None:
+                    solution[:, columns] = kernels.cholesky_solve(system, rhs[:, columns])
+                else:
+                    # Column 0 of the design is ones: Phi^T (y - r) = rhs - G[:, 0] r.
+                    rest = self.fixed_rest[columns]
+                    shifted = rhs[1:, columns] - np.outer(gram[g][1:, 0], rest)
+                    solution[0, columns] = rest
+                    solution[1:, columns] = kernels.cholesky_solve(
+                        np.ascontiguousarray(system[1:, 1:]), np.ascontiguousarray(shifted)
+                    )
             except ValueError:
                 raise TrainingError(
                     "the animeme system is singular: use a ridge > 0 or more data"
@@ -646,6 +665,8 @@ def fit_dam(
         hold_ends (False) : clamp the animeme's normalised time to [-1/2, 1/2].
         dominance ("gaussian") : or "exponential" (Cohen-Massaro's shape; use
         a larger truncation, e.g. 8).
+        fix_rest (False) : the rest pose is the mean recorded pose of the
+        silence frames instead of a fitted intercept.
         learn_lead (False), lead (0.0 s), lead_bounds ((-0.2, 0.2) s) : the
         lead time (fitted when learn_lead, else held at lead).
         min_frames (25) : frames a phoneme needs to get its own class.
