@@ -16,7 +16,8 @@ channels):
 - ``truncation``, ``epsilon``, ``reach`` (= truncation * max span *
   duration cap, seconds) and ``fade_length`` scalars;
 - ``normalised``: output form; ``shared_span``: every channel of a class
-  has the same symmetric span, so one exp per instance serves all channels;
+  has the same span (on each side), so one exp per instance serves all
+  channels;
   ``hold_ends``: the animeme's normalised time is clamped to [-1/2, 1/2]
   (it holds its end values outside the phoneme); ``laplace``: the
   dominance is ``exp(-|dt| / span)`` instead of the Gaussian.
@@ -76,8 +77,8 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
     n_coef = coef.shape[1]
     n_channels = coef.shape[2]
     if shared_span:
-        # One span for every channel: test the truncation before any work.
-        span = span_before[k, 0] * dspan
+        # One span (per side) for every channel: test the truncation before any work.
+        span = (span_before[k, 0] if dt <= 0.0 else span_after[k, 0]) * dspan
         if abs(dt) > truncation * span:
             return
     u = dt / dur

@@ -37,7 +37,8 @@ def model_kernel_args(model: DamModel) -> dict:
     if cached is not None:
         return cached
     before, after = model.span_arrays()
-    shared = bool(np.all(before == before[:, :1]) and np.array_equal(before, after))
+    # Spans per class (not per channel), symmetric or not: one exp per instance.
+    shared = bool(np.all(before == before[:, :1]) and np.all(after == after[:, :1]))
     args = {
         "coef": np.array(model.coefficients, dtype=np.float64, order="C"),  # writable copy: numba signatures take mutable arrays
         "span_before": before,
