@@ -70,3 +70,16 @@ def random_events(
         events.append(PhonemeEvent(phoneme, t, None if onset_only else t + duration))
         t += duration
     return events
+
+
+def probe_streams(path) -> dict:
+    """ffprobe's streams of a media file by codec type, with counted frames (``nb_read_frames``)."""
+    import json
+    import subprocess
+
+    probe = subprocess.run(
+        ["ffprobe", "-v", "error", "-count_frames", "-show_entries", "stream=codec_type,width,height,nb_read_frames",
+         "-of", "json", str(path)],
+        capture_output=True, text=True, check=True, timeout=60,
+    )  # fmt: skip
+    return {s["codec_type"]: s for s in json.loads(probe.stdout)["streams"]}

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 import wave
 
 import numpy as np
@@ -15,6 +14,7 @@ from dam_live.cli import main
 from dam_live.cli.preview import parse_size
 from dam_live.errors import ConfigError
 from dam_live.synth import frame_times
+from factories import probe_streams
 
 PHONEMES = [("sil", 0.0, 0.1), ("AA", 0.1, 0.3), ("M", 0.3, 0.4), ("sil", 0.4, 0.5)]
 
@@ -69,12 +69,7 @@ def test_phonemes_and_wav_to_mp4(tmp_path, phonemes, capsys):
     out = tmp_path / "a.mp4"
     args = ["preview", "--phonemes", str(phonemes), "--wav", str(wav), "--headless", "--out", str(out)]
     assert main([*args, "--size", "64x48", "--fps", "12"]) == 0, capsys.readouterr().err
-    probe = subprocess.run(
-        ["ffprobe", "-v", "error", "-count_frames", "-show_entries", "stream=codec_type,width,height,nb_read_frames",
-         "-of", "json", str(out)],
-        capture_output=True, text=True, check=True, timeout=60,
-    )  # fmt: skip
-    streams = {s["codec_type"]: s for s in json.loads(probe.stdout)["streams"]}
+    streams = probe_streams(out)
     assert set(streams) == {"video", "audio"}
     assert (streams["video"]["width"], streams["video"]["height"]) == (64, 48)
     assert int(streams["video"]["nb_read_frames"]) == len(frame_times(1.0, 12))  # as long as the audio

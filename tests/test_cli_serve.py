@@ -152,7 +152,8 @@ def test_serve_with_a_config_of_two_streams_then_sigterm(tmp_path):
     by_stream = {name: [next(x for x in f["frames"] if x["stream"] == name)["weights"] for f in frames] for name in ("alice", "bob")}
     assert set(by_stream["bob"][0]) == {"aa", "ih", "ou", "ee", "oh"}
     assert max(w["aa"] for w in by_stream["bob"]) > 0.2
-    rest = load_default_model().rest_pose[load_default_model().channels.index("JawOpen")]
+    model = load_default_model()
+    rest = model.rest_pose[model.channels.index("JawOpen")]
     assert all(w["JawOpen"] == pytest.approx(rest, abs=1e-4) for w in by_stream["alice"])  # alice said nothing
 
 

@@ -40,6 +40,14 @@ def _utterances(p):
         yield f, j
 
 
+def _assert_matches_reference(pred, model, p):
+    """pred (T, C) of packed utterances p equals the NumPy reference evaluator's."""
+    for f, j in _utterances(p):
+        n = j.stop - j.start
+        instances = Instances(p["cls"][j], p["mu"][j], p["dur"][j], p["dspan"][j], np.full(n, np.inf))
+        np.testing.assert_allclose(pred[f], evaluate_reference(model, instances, p["times"][f]), atol=1e-12)
+
+
 def _model(coef, rest, before, after, *, normalised, truncation):
     classes = PHONEMES[:K]
     return DamModel(
@@ -50,8 +58,8 @@ def _model(coef, rest, before, after, *, normalised, truncation):
     )
 
 
-def _dam_design(p, before, after, channel, *, normalised, truncation, order=M, epsilon=1e-4):
-    """Dense design matrix Phi (T, 1 + K (M+1)) for one channel's spans."""
+def _dam_design(p, before, after, channel, *, normalised, truncation, order=M, epsilon=1e-4, weight=None):
+    """Dense design matrix Phi (T, 1 + K (M+1)) for one channel's spans (and dominance weights)."""
     phi = np.zeros((p["times"].size, 1 + K * (order + 1)))
     phi[:, 0] = 1.0
     for f, j in _utterances(p):
@@ -60,6 +68,8 @@ def _dam_design(p, before, after, channel, *, normalised, truncation, order=M, e
         k = p["cls"][j]
         span = np.where(dt <= 0, before[k, channel], after[k, channel]) * p["dspan"][j]
         d = np.where(np.abs(dt) <= truncation * span, np.exp(-(dt**2) / (2 * span**2)), 0.0)
+        if weight is not None:
+            d = weight[k, channel] * d
         if normalised:
             d = d / (epsilon + d.sum(axis=1, keepdims=True))
         u = dt / p["dur"][j]
@@ -105,10 +115,7 @@ def test_dam_loss_prediction_matches_reference_evaluator(rng, normalised):
         coef, before, after, rest, truncation=3.0, epsilon=1e-4, normalised=normalised, targets=y,
     )
     model = _model(coef, rest, before, after, normalised=normalised, truncation=3.0)
-    for f, j in _utterances(p):
-        n = j.stop - j.start
-        instances = Instances(p["cls"][j], p["mu"][j], p["dur"][j], p["dspan"][j], np.full(n, np.inf))
-        np.testing.assert_allclose(pred[f], evaluate_reference(model, instances, p["times"][f]), atol=1e-12)
+    _assert_matches_reference(pred, model, p)
     assert loss == pytest.approx(float(np.sum((pred - y) ** 2)), rel=1e-12)
 
 
@@ -154,22 +161,8 @@ def test_weighted_gram_matches_dense_design(rng):
         channel_shared=False, weight=weight,
     )
     for c in range(C):
-        # A weight scales each instance's dominance: the dense design with spans
-        # unchanged and every dominance multiplied by its class's weight.
-        phi = np.zeros((p["times"].size, 1 + K * (M + 1)))
-        phi[:, 0] = 1.0
-        for f, j in _utterances(p):
-            t = p["times"][f][:, None]
-            dt = t - p["mu"][j][None, :]
-            k = p["cls"][j]
-            span = np.where(dt <= 0, before[k, c], after[k, c]) * p["dspan"][j]
-            d = weight[k, c] * np.where(np.abs(dt) <= 3.0 * span, np.exp(-(dt**2) / (2 * span**2)), 0.0)
-            d = d / (1e-4 + d.sum(axis=1, keepdims=True))
-            u = dt / p["dur"][j]
-            rows = np.arange(f.start, f.stop)
-            for a in range(k.size):
-                for m in range(M + 1):
-                    phi[rows, 1 + k[a] * (M + 1) + m] += d[:, a] * u[:, a] ** m
+        # A weight scales each instance's dominance, spans unchanged.
+        phi = _dam_design(p, before, after, c, normalised=True, truncation=3.0, weight=weight)
         np.testing.assert_allclose(gram[c], phi.T @ phi, rtol=1e-10, atol=1e-10)
         np.testing.assert_allclose(rhs[:, c], phi.T @ y[:, c], rtol=1e-10, atol=1e-10)
 
@@ -191,10 +184,7 @@ def test_weighted_loss_matches_reference_and_finite_differences(rng):
 
     _, pred, *_ = loss(weight, truncation=3.0)
     model = _model(coef, rest, before, after, normalised=True, truncation=3.0).replace(weight=weight)
-    for f, j in _utterances(p):
-        n = j.stop - j.start
-        instances = Instances(p["cls"][j], p["mu"][j], p["dur"][j], p["dspan"][j], np.full(n, np.inf))
-        np.testing.assert_allclose(pred[f], evaluate_reference(model, instances, p["times"][f]), atol=1e-12)
+    _assert_matches_reference(pred, model, p)
     grad_weight = loss(weight)[5]
     h = 1e-6
     for k, c in [(0, 0), (1, 2), (3, 1), (2, 0)]:
@@ -228,10 +218,7 @@ def test_held_ends_gram_loss_and_lead_gradient(rng):
 
     _, pred, *_ = loss(0.0, truncation=3.0)
     model = _model(coef, rest, before, after, normalised=True, truncation=3.0).replace(hold_ends=True)
-    for f, j in _utterances(p):
-        n = j.stop - j.start
-        instances = Instances(p["cls"][j], p["mu"][j], p["dur"][j], p["dspan"][j], np.full(n, np.inf))
-        np.testing.assert_allclose(pred[f], evaluate_reference(model, instances, p["times"][f]), atol=1e-12)
+    _assert_matches_reference(pred, model, p)
     unclamped = kernels.train_dam_loss(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
         coef, before, after, rest, truncation=3.0, epsilon=1e-4, normalised=True, targets=y,
@@ -272,10 +259,7 @@ def test_exponential_dominance_gram_loss_and_gradients(rng):
     model = _model(coef, rest, before, after, normalised=True, truncation=8.0).replace(
         weight=weight, dominance="exponential"
     )
-    for f, j in _utterances(p):
-        n = j.stop - j.start
-        instances = Instances(p["cls"][j], p["mu"][j], p["dur"][j], p["dspan"][j], np.full(n, np.inf))
-        np.testing.assert_allclose(pred[f], evaluate_reference(model, instances, p["times"][f]), atol=1e-12)
+    _assert_matches_reference(pred, model, p)
     lead, h = 0.013, 1e-6
     _, _, grad_before, grad_after, grad_lead = loss(before, after, lead)
     for k, c in [(0, 0), (1, 2), (3, 1)]:

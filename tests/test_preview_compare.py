@@ -3,9 +3,7 @@ sequences, and (GL) real side-by-side renders of GRID and of a small set."""
 
 from __future__ import annotations
 
-import json
 import shutil
-import subprocess
 import wave
 
 import numpy as np
@@ -30,6 +28,7 @@ from dam_live.preview.compare import (
 )
 from dam_live.train.baselines import save_baselines
 from dam_live.train.evaluate import predict_offline, split_uids
+from factories import probe_streams
 
 CLASSES = ("sil", "AA", "B", "S", "UW")
 MODEL_CHANNELS = ("JawOpen", "MouthClose", "MouthPucker", "TongueOut")
@@ -304,12 +303,7 @@ def test_mp4_with_a_baselines_file_gets_the_audio(rng, utterances, tmp_path, cap
     err = capsys.readouterr().err
     assert f"baselines static from {baselines_path} ({len(TRAIN_UIDS)} training utterances)" in err
     assert "fitting" not in err
-    probe = subprocess.run(
-        ["ffprobe", "-v", "error", "-count_frames", "-show_entries", "stream=codec_type,width,height,nb_read_frames",
-         "-of", "json", str(out)],
-        capture_output=True, text=True, check=True, timeout=60,
-    )  # fmt: skip
-    streams = {s["codec_type"]: s for s in json.loads(probe.stdout)["streams"]}
+    streams = probe_streams(out)
     assert set(streams) == {"video", "audio"}
     assert (streams["video"]["width"], streams["video"]["height"]) == (192, 48)
     chosen = next(u for u in utterances if u.uid == TEST_UIDS[0])

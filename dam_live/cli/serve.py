@@ -103,9 +103,7 @@ def build(args: argparse.Namespace):
     else:
         config = ServeConfig(streams=[StreamConfig(args.stream, args.model or "default", args.retarget or "arkit")])
     if args.gain is not None:
-        if not 0 < args.gain <= 100:
-            raise ConfigError(f"--gain must be in (0, 100], got {args.gain}")
-        config.streams[0].gain = args.gain
+        config.streams[0].gain = args.gain  # checked by the retargeter
     if args.fps is not None:
         config.fps = args.fps
     if args.lookahead is not None:

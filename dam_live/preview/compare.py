@@ -171,10 +171,9 @@ class Comparison:
 
 def model_training_uids(model: DamModel) -> set[str]:
     """The utterance ids *model* records as its training data (empty if none)."""
-    metadata = model.metadata if isinstance(model.metadata, Mapping) else {}
-    training = metadata.get("training")
-    uids = training.get("utterances") if isinstance(training, Mapping) else None
-    return {str(u) for u in uids} if isinstance(uids, (list, tuple)) else set()
+    from ..train.evaluate import recorded_training_uids
+
+    return recorded_training_uids(model) or set()
 
 
 def _listing(uids: Sequence[str], limit: int = 5) -> str:

@@ -47,6 +47,7 @@ __all__ = [
     "hash_fraction",
     "split_uids",
     "split_utterances",
+    "recorded_training_uids",
     "predict_offline",
     "predict_streaming",
     "score_predictions",
@@ -243,10 +244,12 @@ def _check_disjoint(train: Sequence[Utterance], test: Sequence[Utterance]) -> No
         )
 
 
-def _model_training_uids(model: DamModel) -> set[str] | None:
+def recorded_training_uids(model: DamModel) -> set[str] | None:
+    """The utterance ids *model*'s metadata lists as its training data, or
+    None when it lists none (a hand-set model)."""
     training = model.metadata.get("training") if isinstance(model.metadata, Mapping) else None
     uids = training.get("utterances") if isinstance(training, Mapping) else None
-    return set(uids) if isinstance(uids, list) else None
+    return {str(u) for u in uids} if isinstance(uids, (list, tuple)) else None
 
 
 def evaluate(
@@ -306,7 +309,7 @@ def evaluate(
 
     say = log or (lambda line: None)
     split = None
-    recorded = _model_training_uids(model)
+    recorded = recorded_training_uids(model)
     if test is None:
         train, test = split_utterances(train, test_fraction=test_fraction)
         split = {"rule": f"sha256('{SPLIT_SALT}:' + uid) < {test_fraction:g}", "test_fraction": test_fraction}
