@@ -16,7 +16,7 @@ What is measured:
   core benchmarks     dam_live.bench.run_core_benchmarks (offline synthesis,
                       streaming p50/p99, many streams, first frame), unless
                       --smoke.
-  live benchmarks     dam_live.live.bench.run_live_benchmarks over loopback
+  live benchmarks     dam_live.bench.live.run_live_benchmarks over loopback
                       (phoneme-to-frame latency through a real WebSocket
                       server, tick lateness, frame-interval jitter, streams
                       sustained), when that module is present and not --no-live.
@@ -56,7 +56,7 @@ def frame_latency_distribution(model, *, seconds: float, fps: float = 60.0, look
     """
     import numpy as np
 
-    from dam_live.bench import speech_events
+    from dam_live.bench.core import speech_events
     from dam_live.stream import StreamingEvaluator
 
     events = speech_events(seconds)
@@ -83,7 +83,7 @@ def frame_latency_distribution(model, *, seconds: float, fps: float = 60.0, look
 
 
 def run(args: argparse.Namespace) -> dict:
-    from dam_live.bench import synthetic_model
+    from dam_live.bench.core import synthetic_model
     from dam_live.model import load_default_model
 
     say = (lambda message: print(f"latency_report: {message} ...", file=sys.stderr, flush=True))
@@ -104,14 +104,14 @@ def run(args: argparse.Namespace) -> dict:
         "default model": frame_latency_distribution(load_default_model(), seconds=seconds),
     }
     if not args.smoke:
-        from dam_live.bench import run_core_benchmarks
+        from dam_live.bench.core import run_core_benchmarks
 
         report["core"] = run_core_benchmarks(quick=args.quick, progress=say)
     if not args.no_live:
         try:
-            from dam_live.live.bench import run_live_benchmarks
+            from dam_live.bench.live import run_live_benchmarks
         except ImportError as error:
-            report["live"] = {"skipped": f"dam_live.live.bench is not available ({error})"}
+            report["live"] = {"skipped": f"dam_live.bench.live is not available ({error})"}
         else:
             say("live transports over loopback")
             if args.smoke:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from dam_live.live.espeak import espeak_available
+from dam_live.sources.espeak import espeak_available
 from dam_live.model import load_default_model
 
 ROOT = Path(__file__).resolve().parents[1]

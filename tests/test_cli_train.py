@@ -45,7 +45,7 @@ def test_train_writes_a_mouth_model(grid_dir, tmp_path, capsys):
 
 @pytest.mark.data
 def test_train_holdout_leaves_out_the_eval_test_split(grid_dir, tmp_path):
-    from dam_live.train.evaluate import split_uids
+    from dam_live.train.split import split_uids
 
     ids = GRID_IDS + ("bbas3a", "bbaszn", "bbaz4n", "bbaz5s")
     out = tmp_path / "m.json"

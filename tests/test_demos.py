@@ -34,7 +34,7 @@ CHROMIUM_ARGS = [
 
 
 def espeak_or_skip() -> None:
-    from dam_live.live.espeak import espeak_available
+    from dam_live.sources.espeak import espeak_available
 
     if not espeak_available():
         pytest.skip("libespeak-ng is not installed (apt-get install libespeak-ng1)")

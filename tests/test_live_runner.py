@@ -659,7 +659,7 @@ def test_osc_and_stdin_sources_feed_the_runner(model):
 
     from pythonosc.udp_client import SimpleUDPClient
 
-    from dam_live.live.sources import OscInSource, StdinSource
+    from dam_live.live.inputs import OscInSource, StdinSource
 
     async def scenario():
         clock = ManualClock(0.0)

@@ -27,7 +27,8 @@ from dam_live.preview.compare import (
     spread_sample,
 )
 from dam_live.train.baselines import save_baselines
-from dam_live.train.evaluate import predict_offline, split_uids
+from dam_live.train.evaluate import predict_offline
+from dam_live.train.split import split_uids
 from factories import probe_streams
 
 CLASSES = ("sil", "AA", "B", "S", "UW")

@@ -18,7 +18,6 @@ from dam_live.train.baselines import (
     fit_mean_pose,
     fit_mmm,
     fit_static,
-    validation_split,
 )
 
 CLASSES = ("sil", "AA", "B", "S", "UW")
@@ -147,16 +146,6 @@ def test_floors(rng):
         if np.any(labels == k):
             np.testing.assert_allclose(static.poses[k], frames[labels == k].mean(axis=0), atol=1e-12)
 
-
-def test_validation_split_is_deterministic_and_disjoint():
-    uids = [f"utt{i:04d}" for i in range(500)]
-    fit_a, val_a = validation_split(uids)
-    fit_b, val_b = validation_split(list(reversed(uids)))
-    assert set(fit_a) == set(fit_b) and set(val_a) == set(val_b)
-    assert not set(fit_a) & set(val_a) and set(fit_a) | set(val_a) == set(uids)
-    assert 0.15 < len(val_a) / len(uids) < 0.25
-    fit_c, val_c = validation_split(uids[:2])
-    assert len(fit_c) == 1 and len(val_c) == 1
 
 
 def test_baselines_reject_missing_channels(rng):

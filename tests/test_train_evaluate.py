@@ -17,13 +17,11 @@ from dam_live.train.evaluate import (
     MODEL_ORDER,
     evaluate,
     format_report,
-    hash_fraction,
     plot_utterance,
     predict_offline,
     predict_streaming,
     public_report,
     score_predictions,
-    split_uids,
 )
 
 CLASSES = ("sil", "AA", "B", "S", "UW")
@@ -56,22 +54,6 @@ def _utterances(rng, model, n, *, noise=0.01, prefix="u"):
         out.append(Utterance(f"{prefix}{q:03d}", tuple(events), times, values, CHANNELS))
     return out
 
-
-def test_split_is_deterministic_disjoint_and_per_id():
-    uids = [f"bb{i:04d}" for i in range(1000)]
-    train, test = split_uids(uids)
-    assert not set(train) & set(test) and set(train) | set(test) == set(uids)
-    assert 0.17 < len(test) / len(uids) < 0.23
-    # the same ids split the same way, whatever the order and whatever else is present
-    train2, test2 = split_uids(list(reversed(uids)) + ["extra1", "extra2"])
-    assert set(test) == set(test2) - {"extra1", "extra2"}
-    assert hash_fraction("bbaf3s") == hash_fraction("bbaf3s")
-    assert 0.0 <= hash_fraction("bbaf3s") < 1.0
-    assert split_uids(uids, test_fraction=0.1)[1] != test
-    with pytest.raises(TrainingError, match="between 0 and 1"):
-        split_uids(uids, test_fraction=1.5)
-    with pytest.raises(TrainingError, match="give more utterances"):
-        split_uids(["one"])
 
 
 def test_scores_are_rmse_per_frame_and_channel_with_paired_channels():
@@ -147,7 +129,7 @@ def test_evaluate_refuses_overlapping_or_seen_test_data(rng):
 
 
 def test_a_model_trained_on_the_split_training_part_is_scored_as_is(rng):
-    from dam_live.train.evaluate import split_utterances
+    from dam_live.train.split import split_utterances
     from dam_live.train.fit import fit_dam
 
     truth = _model(rng)

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from dam_live.align import compare_alignment_sets
+from dam_live.sources.align import compare_alignment_sets
 from dam_live.cli import main
 from dam_live.errors import DataError
 from dam_live.io.dataset import load_dataset

@@ -152,7 +152,7 @@ def test_probe_rejects_what_is_not_a_video(tmp_path):
 
 @pytest.mark.data
 def test_ffmpeg_frames_and_audio_of_a_shared_video(grid_dir, tmp_path):
-    from dam_live.align import read_wav
+    from dam_live.sources.align import read_wav
 
     video = grid_dir / "video" / "bbaf3s.mpg"
     info = probe_video(video)

@@ -118,7 +118,7 @@ def _pronunciations(args: argparse.Namespace) -> dict[str, str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..align import Aligner, align, compare_alignments
+    from ..sources.align import Aligner, align, compare_alignments
     from ..io.textgrid import write_textgrid
 
     if args.max_edge_phone < 0:

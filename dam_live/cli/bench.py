@@ -38,7 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..bench import run_core_benchmarks
+    from ..bench.core import run_core_benchmarks
 
     progress = (lambda message: print(f"bench: {message} ...", file=sys.stderr, flush=True))
     results = run_core_benchmarks(quick=args.quick, progress=progress)
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _training(args: argparse.Namespace, recipe: str) -> dict:
     try:
-        from ..train.speed import measure_training_speed
+        from ..bench.train import measure_training_speed
     except ImportError as error:
         return {"skipped": f"training benchmark not available ({error})"}
     return measure_training_speed(data=args.data, quick=args.quick, recipe=recipe)
@@ -72,7 +72,7 @@ def _training(args: argparse.Namespace, recipe: str) -> dict:
 
 def _live(args: argparse.Namespace) -> dict:
     try:
-        from ..live.bench import run_live_benchmarks
+        from ..bench.live import run_live_benchmarks
     except ImportError as error:
         return {"skipped": f"live benchmark not available ({error})"}
     return run_live_benchmarks(quick=args.quick)

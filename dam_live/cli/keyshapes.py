@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--k-max must be >= 1, --subsample >= 2 and --noise-factor > 0")
     frames, folders = load_frame_source(args)
     if args.train_split:
-        from ..train.evaluate import split_uids
+        from ..train.split import split_uids
 
         train, test = split_uids(list(frames.uids))
         frames = frames.subset(train)

@@ -161,7 +161,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         from ..io.jsonl import read_phoneme_jsonl
         from ..model import load_default_model, load_model
-        from ..synth import frame_times, synthesize, text_to_events
+        from ..sources.text import text_to_events
+        from ..synth import frame_times, synthesize
 
         model = load_model(args.model) if args.model else load_default_model()
         if args.text is not None:

@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
     import asyncio
 
     from ..errors import ConfigError
-    from ..live.espeak import audio_output_available, speak, write_wav
+    from ..sources.espeak import audio_output_available, speak, write_wav
 
     if not args.fps > 0:
         raise ConfigError(f"--fps must be positive, got {args.fps!r}")
@@ -213,7 +213,7 @@ async def _say(args: argparse.Namespace, speech, spec, ws_address, *, local_audi
 
     from ..live.clock import MonotonicClock
     from ..live.config import make_frame_server
-    from ..live.espeak import play_pcm, stop_playback
+    from ..sources.espeak import play_pcm, stop_playback
     from ..live.runner import LiveRunner, LiveServer, WebSocketOutput
     from ..wire.messages import InterruptMessage, PhonemesMessage, UtteranceMessage
 

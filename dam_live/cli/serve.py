@@ -153,7 +153,7 @@ async def _serve(args: argparse.Namespace, config, specs) -> int:
     from ..live.clock import MonotonicClock
     from ..live.config import make_frame_server
     from ..live.runner import DEFAULT_LOOKAHEAD, LiveRunner, LiveServer
-    from ..live.sources import OscInSource, StdinSource
+    from ..live.inputs import OscInSource, StdinSource
 
     kernels.warm_up()  # before t0, so the first ticks are not late
     clock = MonotonicClock()

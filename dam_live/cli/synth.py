@@ -56,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
     from ..io.jsonl import read_phoneme_jsonl
     from ..model import load_default_model, load_model
     from ..phonemes import PhonemeMapper
-    from ..synth import frame_times, synthesize, text_to_events
+    from ..sources.text import text_to_events
+    from ..synth import frame_times, synthesize
 
     if not args.fps > 0:
         raise ConfigError(f"--fps must be > 0, got {args.fps}")

@@ -135,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..errors import ConfigError
     from ..io.dataset import load_dataset
-    from ..train.evaluate import SPLIT_SALT, split_utterances
+    from ..train.split import SPLIT_SALT, split_utterances
     from ..train.fit import fit_dam
 
     started = time.perf_counter()

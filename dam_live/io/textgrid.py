@@ -2,7 +2,7 @@
 
 Reads the long ("text file") and short ("short text file") formats Praat
 writes, as produced by Montreal Forced Aligner, pocketsphinx's
-``pocketsphinx_to_textgrid`` and :mod:`dam_live.align`; UTF-8 (with or
+``pocketsphinx_to_textgrid`` and :mod:`dam_live.sources.align`; UTF-8 (with or
 without a byte order mark) and Praat's UTF-16. Writes the long format.
 
 Both formats are the same token stream — numbers, quoted strings (``""``

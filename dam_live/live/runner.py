@@ -18,7 +18,7 @@ Two layers, as in the rest of dam_live:
     Drives a runner on a :class:`~dam_live.live.clock.Clock` and owns the
     transports: the WebSocket :class:`~dam_live.live.websocket.FrameServer`
     (frames out, messages in), and optionally stdin and OSC input
-    (:mod:`dam_live.live.sources`).
+    (:mod:`dam_live.live.inputs`).
 
 Time
 ----
@@ -1147,7 +1147,7 @@ class LiveServer:
         WebSocket server; its ``on_message`` hook is set to the runner, and
         every :class:`WebSocketOutput` of the runner is attached to it.
     sources : list, optional
-        Input sources from :mod:`dam_live.live.sources` (stdin, OSC); each
+        Input sources from :mod:`dam_live.live.inputs` (stdin, OSC); each
         has ``async start(handler)`` and ``async stop()``.
     on_tick : callable, optional
         ``on_tick(result: TickFrames)`` after each emitted tick (progress

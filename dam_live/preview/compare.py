@@ -15,7 +15,7 @@ the baseline
     ``max_train`` training utterances.
 
 The utterance must be held out: by default it is the first utterance of the
-test part of :func:`dam_live.train.evaluate.split_uids` that neither the
+test part of :func:`dam_live.train.split.split_uids` that neither the
 model (``model.metadata["training"]["utterances"]``) nor the baseline was
 trained on; a chosen one that either was trained on is refused. Nothing here
 renders or writes; call order::
@@ -197,7 +197,7 @@ def select_utterance(
         Every utterance id of the data, in order.
     uid : str, optional
         The utterance asked for; default: the first id of the test part of
-        :func:`~dam_live.train.evaluate.split_uids` that is in neither
+        :func:`~dam_live.train.split.split_uids` that is in neither
         training set.
     model_training, baseline_training : iterable of str
         Ids the DAM model and the baseline were trained on.
@@ -212,7 +212,7 @@ def select_utterance(
         *uid* is training data of the model or the baseline, or every test
         utterance is.
     """
-    from ..train.evaluate import DEFAULT_TEST_FRACTION, split_uids
+    from ..train.split import DEFAULT_TEST_FRACTION, split_uids
 
     uids = list(dict.fromkeys(str(u) for u in uids))
     model_training, baseline_training = set(model_training), set(baseline_training)
@@ -242,9 +242,9 @@ def select_utterance(
 
 
 def _test_part(uids: Sequence[str], fraction: float) -> list[str]:
-    from ..train.evaluate import hash_fraction
+    from ..train.split import hash_split
 
-    return [u for u in uids if hash_fraction(u) < fraction]
+    return hash_split(uids, fraction=fraction)[1]
 
 
 def shared_channels(
@@ -414,7 +414,8 @@ def build_comparison(
     TrainingError
         The utterance was training data of the model or of the baseline.
     """
-    from ..train.evaluate import DEFAULT_TEST_FRACTION, predict_offline, split_uids
+    from ..train.evaluate import predict_offline
+    from ..train.split import DEFAULT_TEST_FRACTION, split_uids
     from ..train.fit import common_channels, fit_settings
 
     say = log or (lambda line: None)

@@ -39,6 +39,7 @@ from ..errors import TrainingError
 from ..io.capture import Utterance
 from .fit import Packed, choose_classes, class_table, common_channels, pack_utterances
 from .channels import resolve_channels
+from .split import validation_split
 
 __all__ = [
     "CohenMassaro",
@@ -49,7 +50,6 @@ __all__ = [
     "fit_mmm",
     "fit_static",
     "fit_mean_pose",
-    "validation_split",
     "save_baselines",
     "load_baselines",
 ]
@@ -58,21 +58,6 @@ __all__ = [
 MMM_REFERENCE_DURATION = 0.1
 #: Iterations over which the relative decrease must stay below the tolerance (as DAM's fit).
 _PATIENCE = 3
-
-
-def validation_split(uids: Sequence[str], *, fraction: float = 0.2, salt: str = "dam_live-validation-v1"):
-    """Split *uids* into (fit, validation) by a hash of each id (deterministic).
-
-    Used inside a training set to choose hyper-parameters; the evaluation's
-    test split (:func:`dam_live.train.evaluate.split_uids`) uses another salt.
-    """
-    from .evaluate import hash_fraction
-
-    validation = [u for u in uids if hash_fraction(u, salt) < fraction]
-    fit = [u for u in uids if hash_fraction(u, salt) >= fraction]
-    if not fit or not validation:  # tiny sets: hold out the last one
-        return list(uids[:-1]), list(uids[-1:])
-    return fit, validation
 
 
 @dataclass(frozen=True)

@@ -16,18 +16,13 @@ data has, for:
     the baselines and floors of :mod:`dam_live.train.baselines`, fitted on
     the training utterances only.
 
-Splits are by a hash of the utterance id (:func:`split_uids`): utterance
-*u* is a test utterance when ``sha256(salt + ":" + u)``, read as a fraction
-of 2**64 from its first 8 bytes, is below the test fraction (default 0.2,
-salt ``"dam_live-split-v1"``). An utterance's side never depends on which
-other utterances are present, and the same ids always split the same way.
-Hyper-parameters are chosen on a second hash split inside the training part
-(:func:`dam_live.train.baselines.validation_split`), never on the test part.
+The test utterances are those of the hash split of :mod:`dam_live.train.split`
+(:func:`~dam_live.train.split.split_uids`); hyper-parameters are chosen on
+its validation split inside the training part, never on the test part.
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
 from typing import Any, Callable, Mapping, Sequence
 
@@ -37,16 +32,12 @@ from ..errors import TrainingError
 from ..io.capture import Utterance
 from ..model import DamModel
 from .channels import MAIN_CHANNELS
+from .split import DEFAULT_TEST_FRACTION, SPLIT_SALT, split_utterances
 
 __all__ = [
     "DEFAULT_LOOKAHEAD",
-    "DEFAULT_TEST_FRACTION",
-    "SPLIT_SALT",
     "PAPER_RATIOS",
     "MODEL_ORDER",
-    "hash_fraction",
-    "split_uids",
-    "split_utterances",
     "recorded_training_uids",
     "predict_offline",
     "predict_streaming",
@@ -61,10 +52,6 @@ __all__ = [
 #: in the ``dam_stream`` score: what a live aligner or TTS engine that emits
 #: phonemes 100 ms ahead of the audio would give.
 DEFAULT_LOOKAHEAD = 0.1
-#: Share of utterances held out for testing.
-DEFAULT_TEST_FRACTION = 0.2
-#: Salt of the test split's hash.
-SPLIT_SALT = "dam_live-split-v1"
 #: The seed paper's ratios (Figure 3: DAM 0.0524, Cohen-Massaro 0.0858, MMM 0.0793).
 PAPER_RATIOS = {"dam/cohen_massaro": 0.61, "dam/mmm": 0.66}
 #: Report order of the scored models.
@@ -78,43 +65,6 @@ _LABELS = {
     "static": "static poses",
     "mean_pose": "mean pose",
 }
-
-
-def hash_fraction(uid: str, salt: str = SPLIT_SALT) -> float:
-    """A number in [0, 1) fixed by *uid* and *salt* (first 8 bytes of SHA-256)."""
-    digest = hashlib.sha256(f"{salt}:{uid}".encode("utf-8")).digest()
-    return int.from_bytes(digest[:8], "big") / 2.0**64
-
-
-def split_uids(
-    uids: Sequence[str], *, test_fraction: float = DEFAULT_TEST_FRACTION, salt: str = SPLIT_SALT
-) -> tuple[list[str], list[str]]:
-    """(train, test) ids, in their given order; see the module docstring.
-
-    Raises
-    ------
-    TrainingError
-        A fraction outside (0, 1), or a split that leaves one side empty.
-    """
-    if not 0.0 < test_fraction < 1.0:
-        raise TrainingError(f"test fraction must be between 0 and 1, got {test_fraction!r}")
-    test = [u for u in uids if hash_fraction(u, salt) < test_fraction]
-    train = [u for u in uids if hash_fraction(u, salt) >= test_fraction]
-    if not train or not test:
-        raise TrainingError(
-            f"splitting {len(uids)} utterances at {test_fraction:g} leaves "
-            f"{len(train)} for training and {len(test)} for testing: give more utterances"
-        )
-    return train, test
-
-
-def split_utterances(
-    utterances: Sequence[Utterance], *, test_fraction: float = DEFAULT_TEST_FRACTION, salt: str = SPLIT_SALT
-) -> tuple[list[Utterance], list[Utterance]]:
-    """:func:`split_uids` applied to utterances."""
-    train, _ = split_uids([u.uid for u in utterances], test_fraction=test_fraction, salt=salt)
-    keep = set(train)
-    return [u for u in utterances if u.uid in keep], [u for u in utterances if u.uid not in keep]
 
 
 def _columns(model_channels: Sequence[str], channels: Sequence[str]) -> list[int]:

@@ -15,7 +15,7 @@ or redone by hand with its own command::
 
 The utterance id of a video is its file stem. Key shapes are chosen from,
 and the model is trained on, the training side of ``dam-live eval``'s
-hash split (:func:`dam_live.train.evaluate.split_uids`) when it has both
+hash split (:func:`dam_live.train.split.split_uids`) when it has both
 sides, so the split's test utterances stay unseen.
 
 :func:`evaluate_on_landmarks` then scores the model on another set of
@@ -188,7 +188,7 @@ def find_transcript(video: str | os.PathLike, folders: Sequence[str | os.PathLik
 
 
 def _split(uids: Sequence[str]) -> tuple[list[str], list[str]]:
-    from ..train.evaluate import split_uids
+    from ..train.split import split_uids
 
     try:
         return split_uids(list(uids))
@@ -249,7 +249,7 @@ def from_videos(
     ------
     DataError, AlignError, TrackError, TrainingError
     """
-    from ..align import Aligner, align
+    from ..sources.align import Aligner, align
     from ..io.dataset import load_dataset
     from ..io.textgrid import write_textgrid
     from ..train.fit import fit_dam
@@ -389,7 +389,8 @@ def evaluate_on_landmarks(
         the counts), plus ``"reconstruction"`` (the cross-mapping error of
         *frames*).
     """
-    from ..train.evaluate import evaluate, predict_offline, score_predictions, split_utterances
+    from ..train.evaluate import evaluate, predict_offline, score_predictions
+    from ..train.split import split_utterances
 
     if baselines not in ("all", "floors"):
         raise ConfigError(f"baselines must be 'all' or 'floors', got {baselines!r}")

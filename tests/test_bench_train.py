@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from dam_live.train.speed import measure_training_speed
+from dam_live.bench.train import measure_training_speed
 
 
 def test_missing_data_is_reported_not_raised(tmp_path):

@@ -55,7 +55,7 @@ def measure_training_speed(
 
     from ..io.dataset import load_dataset
     from ..model import load_default_model
-    from .fit import FIT_DEFAULTS, fit_dam, fit_settings
+    from ..train.fit import FIT_DEFAULTS, fit_dam, fit_settings
 
     if recipe not in ("default_model", "cli"):
         raise ValueError(f"recipe must be 'default_model' or 'cli', got {recipe!r}")

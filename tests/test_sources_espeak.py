@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dam_live.errors import TTSError
-from dam_live.live.espeak import espeak_available, play_pcm, speak, write_wav
+from dam_live.sources.espeak import espeak_available, play_pcm, speak, write_wav
 from dam_live.phonemes import PHONEMES
 
 pytestmark = pytest.mark.skipif(not espeak_available(), reason="libespeak-ng is not installed")

@@ -368,7 +368,7 @@ def word_phonemes(word: str) -> list[str]:
     """Canonical phonemes of an English word (CMU dictionary; digits are
     read one by one; unknown words are spelled letter by letter): the text
     front end's :func:`dam_live.synth.pronounce_word`."""
-    from ..synth import pronounce_word  # imported here: it loads the CMU dictionary
+    from .text import pronounce_word  # imported here: it loads the CMU dictionary
 
     return pronounce_word(word)
 

@@ -10,7 +10,7 @@ import pytest
 
 from dam_live.errors import ProtocolError
 from dam_live.events import PhonemeEvent
-from dam_live.live.adapters import (
+from dam_live.sources.tts import (
     ElevenLabsAdapter,
     WordTiming,
     azure_blendshape_frames,

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from dam_live.bench import ARKIT_52, bench_many_streams, bench_stream, speech_events, synthetic_model
+from dam_live.bench.core import ARKIT_52, bench_many_streams, bench_stream, speech_events, synthetic_model
 from dam_live.cli import main
 
 REQUIRED = (

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from dam_live.live.sources import OscInSource, StdinSource
+from dam_live.live.inputs import OscInSource, StdinSource
 from dam_live.wire.messages import PhonemesMessage, PingMessage, UtteranceMessage
 from dam_live.wire.osc import encode_bundle, encode_message
 

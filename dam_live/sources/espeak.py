@@ -39,7 +39,7 @@ import numpy as np
 from ..errors import TTSError
 from ..events import PhonemeEvent
 from ..phonemes import SILENCE, PhonemeMapper
-from .adapters import WordTiming
+from .tts import WordTiming
 
 __all__ = [
     "EVENT_WORD",

@@ -1,4 +1,4 @@
-"""Tests of dam_live.align (pocketsphinx forced alignment) and ``dam-live align``."""
+"""Tests of dam_live.sources.align (pocketsphinx forced alignment) and ``dam-live align``."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dam_live.align import (
+from dam_live.sources.align import (
     Aligner,
     _limit_edge_phones,
     align,
@@ -198,7 +198,7 @@ def test_resampled_stereo_audio(aligner, tmp_path):
 @pytest.mark.data
 def test_out_of_dictionary_words(aligner, caplog):
     wav, text, _ = grid_utterance("bbaf3s")  # "bin blue at f three soon"
-    with caplog.at_level(logging.WARNING, logger="dam_live.align"):
+    with caplog.at_level(logging.WARNING, logger="dam_live.sources.align"):
         tiers = align(wav, "bin blue at f three zorblax", aligner=aligner)
     assert "'zorblax' is not in cmudict" in caplog.text
     assert [w for _, _, w in tiers["words"] if w][-1] == "zorblax"

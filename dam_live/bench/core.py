@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .events import PhonemeEvent
-from .model import DamModel, default_fallbacks, load_default_model
-from .phonemes import PHONEMES
-from .retarget import ARKIT_NAMES as ARKIT_52
+from ..events import PhonemeEvent
+from ..model import DamModel, default_fallbacks, load_default_model
+from ..phonemes import PHONEMES
+from ..retarget import ARKIT_NAMES as ARKIT_52
 
 __all__ = ["synthetic_model", "speech_events", "run_core_benchmarks", "ARKIT_52"]
 
@@ -68,9 +68,9 @@ def _best_rate(fn, count: int, repeats: int = 3) -> float:
 
 
 def bench_offline(model: DamModel, *, seconds: float = 120.0, fps: float = 60.0) -> dict:
-    from .reference import evaluate_reference
-    from .synth import evaluate_instances, frame_times, synthesize
-    from .timeline import instances_from_events
+    from ..reference import evaluate_reference
+    from ..synth import evaluate_instances, frame_times, synthesize
+    from ..timeline import instances_from_events
 
     events = speech_events(seconds)
     times = frame_times(seconds, fps)
@@ -94,7 +94,7 @@ def bench_offline(model: DamModel, *, seconds: float = 120.0, fps: float = 60.0)
 
 def bench_stream(model: DamModel, *, seconds: float = 60.0, fps: float = 60.0, lookahead: float = 0.1) -> dict:
     """Per-frame latency of StreamingEvaluator.frame with live-like pushes."""
-    from .stream import StreamingEvaluator
+    from ..stream import StreamingEvaluator
 
     events = speech_events(seconds)
     StreamingEvaluator(model).frame(0.0)  # compile / load outside the timing
@@ -125,9 +125,9 @@ def bench_many_streams(
     """StreamBank.tick over many talking streams, as a server runs it: each
     tick pushes the phonemes that came due (start <= t + lookahead), then
     evaluates every stream; also the bare kernel on the same windows."""
-    from . import kernels
-    from .stream import StreamBank
-    from .synth import model_kernel_args
+    from .. import kernels
+    from ..stream import StreamBank
+    from ..synth import model_kernel_args
 
     seconds = ticks / fps + 1.0
     offsets = np.random.default_rng(0).uniform(0, 0.5, n_streams)

@@ -37,9 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import AlignError, DataError
-from .events import PhonemeEvent
-from .phonemes import ARPABET, SILENCE, canonical
+from ..errors import AlignError, DataError
+from ..events import PhonemeEvent
+from ..phonemes import ARPABET, SILENCE, canonical
 
 __all__ = [
     "BRITISH_LETTERS",
@@ -105,7 +105,7 @@ def normalise_transcript(transcript: str) -> list[str]:
 
 @lru_cache(maxsize=1)
 def _cmudict() -> dict[str, list[list[str]]]:
-    from .synth import cmu_dictionary  # one copy of the dictionary per process
+    from .text import cmu_dictionary  # one copy of the dictionary per process
 
     try:
         return cmu_dictionary()
@@ -116,7 +116,7 @@ def _cmudict() -> dict[str, list[list[str]]]:
 def _read_aloud(char: str) -> tuple[str, ...]:
     """A digit's number word or a letter's name, as the text front end reads it."""
     _cmudict()  # a missing cmudict is an AlignError
-    from .synth import pronounce_word
+    from .text import pronounce_word
 
     return tuple(pronounce_word(char))
 
@@ -575,7 +575,7 @@ def align(
 # --- comparison ----------------------------------------------------------------
 
 def _as_phones(alignment, tier: str) -> list[PhonemeEvent]:
-    from .io.textgrid import phones_from_intervals, read_phones
+    from ..io.textgrid import phones_from_intervals, read_phones
 
     if isinstance(alignment, (str, os.PathLike)):
         return read_phones(alignment, tier=tier)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from dam_live.live.bench import run_live_benchmarks
+from dam_live.bench.live import run_live_benchmarks
 
 
 @pytest.mark.slow

@@ -104,9 +104,9 @@ class _ServerThread:
             self.ready.set()
 
     async def _serve(self) -> None:
-        from .clock import MonotonicClock
-        from .config import make_frame_server
-        from .runner import LiveServer
+        from ..live.clock import MonotonicClock
+        from ..live.config import make_frame_server
+        from ..live.runner import LiveServer
 
         clock = MonotonicClock()
         self.loop = asyncio.get_running_loop()
@@ -184,9 +184,9 @@ def _latency_and_jitter(*, samples: int, jitter_s: float, fps: float, lookahead:
     from websockets.asyncio.client import connect
 
     from ..model import load_default_model
-    from .runner import LiveRunner, StreamSpec, VmcOutput, WebSocketOutput
+    from ..live.runner import LiveRunner, StreamSpec, VmcOutput, WebSocketOutput
 
-    from ..synth import text_to_events
+    from ..sources.text import text_to_events
 
     model = load_default_model()
     events = text_to_events(_TEXT, model, start=0.0)  # loads the CMU dictionary before the clock runs
@@ -371,7 +371,7 @@ class _Peers:
         root = str(Path(__file__).resolve().parents[2])  # the folder holding dam_live
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
         self.process = subprocess.Popen(
-            [sys.executable, "-c", "from dam_live.live.bench import _peer_main; _peer_main()"],
+            [sys.executable, "-c", "from dam_live.bench.live import _peer_main; _peer_main()"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
         )  # fmt: skip
         self._lines: list[str] = []
@@ -420,9 +420,9 @@ class _Peers:
 
 def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: float, peers: _Peers) -> dict:
     from ..model import load_default_model
-    from ..synth import text_to_events
+    from ..sources.text import text_to_events
     from ..wire.messages import PhonemesMessage, UtteranceMessage
-    from .runner import LiveRunner, StreamSpec, VmcOutput, WebSocketOutput
+    from ..live.runner import LiveRunner, StreamSpec, VmcOutput, WebSocketOutput
 
     model = load_default_model()
     events = text_to_events(_TEXT, model, start=0.0)
@@ -650,11 +650,11 @@ def _summary(results: dict) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m dam_live.live.bench [--quick] [--duration S] [--json]``."""
+    """``python -m dam_live.bench.live [--quick] [--duration S] [--json]``."""
     import argparse
     import sys
 
-    parser = argparse.ArgumentParser(prog="python -m dam_live.live.bench", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m dam_live.bench.live", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--duration", type=float, help="jitter seconds (default 60, quick 3)")
     parser.add_argument("--samples", type=int, help="latency samples")
