@@ -68,9 +68,15 @@ name in the model's channels; ``clamp`` is optional (default ``[0, 1]``);
 
 Channel name spellings
 ----------------------
-:func:`normalize_arkit_name` maps PascalCase (``JawOpen``), camelCase
-(``jawOpen``), side suffixes (``mouthSmile_L``, ``MouthSmile.R``) and
-namespaced names (``blendShape1.jawOpen``) to the PascalCase name.
+The one normaliser of channel names in dam_live (file readers, the
+preview and the retargeting all use it): :func:`arkit_name` maps
+PascalCase (``JawOpen``), camelCase (``jawOpen``), snake case
+(``jaw_open``), side suffixes (``mouthSmile_L``, ``MouthSmile.R``) and
+namespaced names (``blendShape1.jawOpen``) to the PascalCase ARKit name
+(None for a name that is not an ARKit shape);
+:func:`normalise_channel_name` does the same for ARKit shapes and the
+head and eye rotations of Live Link Face (:data:`HEAD_AND_EYE_NAMES`), and
+returns any other name stripped but otherwise unchanged.
 """
 
 from __future__ import annotations
@@ -79,6 +85,7 @@ import json
 import logging
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -98,7 +105,9 @@ __all__ = [
     "DEFAULT_CLAMP",
     "RetargetPreset",
     "PRESETS",
-    "normalize_arkit_name",
+    "HEAD_AND_EYE_NAMES",
+    "arkit_name",
+    "normalise_channel_name",
     "get_preset",
     "load_mapping",
     "resolve_target",
@@ -129,13 +138,22 @@ VRM1_NAMES: tuple[str, ...] = ("aa", "ih", "ou", "ee", "oh")
 OCULUS_NAMES: tuple[str, ...] = (
     "sil", "PP", "FF", "TH", "DD", "kk", "CH", "SS", "nn", "RR", "aa", "E", "ih", "oh", "ou",
 )  # fmt: skip
+#: The nine head and eye rotations that follow the blend shapes in a Live
+#: Link Face packet (and CSV export). Not blend shapes: read only on request.
+HEAD_AND_EYE_NAMES: tuple[str, ...] = (
+    "HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll",
+    "RightEyeYaw", "RightEyePitch", "RightEyeRoll",
+)  # fmt: skip
 DEFAULT_CLAMP: tuple[float, float] = (0.0, 1.0)
 
 _ARKIT_BY_KEY = {name.lower(): name for name in ARKIT_NAMES}
+# Lower case, separators removed -> canonical spelling (head and eye names).
+_ROTATION_KEYS = {name.lower(): name for name in HEAD_AND_EYE_NAMES}
+_SEPARATORS = re.compile(r"[^0-9a-z]")
 _MAPPING_KEYS = {"targets", "clamp", "name", "description"}
 
 
-def normalize_arkit_name(name: str) -> str | None:
+def arkit_name(name: str) -> str | None:
     """The PascalCase ARKit name for a spelling of it, or None if it is not one.
 
     ``"jawOpen"``, ``"JawOpen"``, ``"mouthSmile_L"``, ``"MouthSmile.R"``,
@@ -153,6 +171,23 @@ def normalize_arkit_name(name: str) -> str | None:
     elif key.endswith("_r"):
         key = key[:-2] + "right"
     return _ARKIT_BY_KEY.get(key.replace("_", ""))
+
+
+@lru_cache(maxsize=1024)
+def normalise_channel_name(name: str) -> str:
+    """The ARKit PascalCase spelling of a blend-shape (or head/eye) name.
+
+    Handles PascalCase (``"JawOpen"``), camelCase (``"jawOpen"``), snake
+    and other separators (``"jaw_open"``) and side suffixes
+    (``"mouthSmile_L"`` -> ``"MouthSmileLeft"``, ``"eyeBlink_R"`` ->
+    ``"EyeBlinkRight"``). A name that is not an ARKit shape or a head/eye
+    rotation is returned stripped but otherwise unchanged.
+    """
+    arkit = arkit_name(name)
+    if arkit is not None:
+        return arkit
+    stripped = str(name).strip()
+    return _ROTATION_KEYS.get(_SEPARATORS.sub("", stripped.lower()), stripped)
 
 
 @dataclass(frozen=True, eq=False)
@@ -384,7 +419,7 @@ def load_mapping(
             raise ConfigError(f"{where}: expected an object {{source: weight}}, got {sources!r}")
         row: dict[str, float] = {}
         for source, weight in sources.items():
-            key = normalize_arkit_name(source) or (source if source in extra else None)
+            key = arkit_name(source) or (source if source in extra else None)
             if key is None:
                 raise ConfigError(
                     f"{where}.{source}: unknown source channel {source!r} "
@@ -428,7 +463,7 @@ def _build_matrix(sources: tuple[str, ...], preset: RetargetPreset) -> np.ndarra
     keys: list[str] = []
     seen: dict[str, str] = {}
     for channel in sources:
-        key = normalize_arkit_name(channel) or channel
+        key = arkit_name(channel) or channel
         if key in seen:
             raise ConfigError(
                 f"source channels {seen[key]!r} and {channel!r} are the same channel {key!r}"

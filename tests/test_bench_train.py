@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from dam_live.bench.train import measure_training_speed
+from dam_live.errors import ConfigError
 
 
 def test_missing_data_is_reported_not_raised(tmp_path):
@@ -13,7 +14,7 @@ def test_missing_data_is_reported_not_raised(tmp_path):
 
 
 def test_bad_recipe_is_refused(tmp_path):
-    with pytest.raises(ValueError, match="recipe"):
+    with pytest.raises(ConfigError, match="recipe"):
         measure_training_speed(data=tmp_path, recipe="fastest")
 
 

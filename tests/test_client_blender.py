@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT / "clients" / "blender"))
 import dam_live_blender  # noqa: E402
 from dam_live_blender import transport, wire  # noqa: E402
 
-from dam_live.retarget import ARKIT_NAMES, VRM0_NAMES, normalize_arkit_name  # noqa: E402
+from dam_live.retarget import ARKIT_NAMES, VRM0_NAMES, arkit_name  # noqa: E402
 from dam_live.wire import osc, vmc  # noqa: E402
 from dam_live.wire.frames import encode_binary_frame, encode_channels_message, encode_json_frame  # noqa: E402
 
@@ -322,7 +322,7 @@ SPELLINGS = [
 
 def test_normalize_matches_dam_live():
     for name in SPELLINGS + list(ARKIT_NAMES):
-        assert wire.normalize_arkit_name(name) == normalize_arkit_name(name), name
+        assert wire.normalize_arkit_name(name) == arkit_name(name), name
 
 
 def test_match_shape_keys():

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from dam_live.live.websocket import DEFAULT_PORT
-from dam_live.retarget import ARKIT_NAMES, normalize_arkit_name
+from dam_live.retarget import ARKIT_NAMES, arkit_name
 from dam_live.wire import frames, osc, vmc
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -277,7 +277,7 @@ def test_csharp_name_key_matches_dam_live_normalisation(parser_exe):
     spellings = ["jawOpen", "JawOpen", "mouthSmile_L", "MouthSmile.R", "mouth_smile_left",
                  "blendShape1.jawOpen", "eyeBlink_R", "mouth-funnel"]  # fmt: skip
     out = run_parser(parser_exe, [f"key {name}" for name in spellings])
-    assert out[:-1] == [normalize_arkit_name(name).lower() for name in spellings]
+    assert out[:-1] == [arkit_name(name).lower() for name in spellings]
 
 
 @needs_mono

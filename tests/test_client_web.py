@@ -457,7 +457,7 @@ def test_malformed_messages_are_counted_and_the_page_keeps_drawing(page, page_ur
 
 def test_decoders_match_dam_live_wire(page, page_url):
     """The page's binary-frame decoder and name normaliser agree with dam_live's."""
-    from dam_live.retarget import normalize_arkit_name
+    from dam_live.retarget import arkit_name
     from dam_live.wire.frames import encode_binary_frame
 
     page.goto(f"{page_url}?ws=ws://127.0.0.1:9/&blink=0")  # nothing listens: stays offline
@@ -484,7 +484,7 @@ def test_decoders_match_dam_live_wire(page, page_url):
         "async (names) => { const m = await import('./dam_live.js'); return names.map(m.normalizeArkitName); }",
         spellings,
     )
-    assert ours == [normalize_arkit_name(name) for name in spellings]
+    assert ours == [arkit_name(name) for name in spellings]
     # VRM lip shapes become mouth poses.
     vrm = page.evaluate("async () => (await import('./dam_live.js')).toArkitWeights({A: 1, aa: 0, O: 0})")
     assert vrm["JawOpen"] == pytest.approx(0.9)

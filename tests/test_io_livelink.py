@@ -11,15 +11,13 @@ import pytest
 
 from dam_live.errors import DataError
 from dam_live.io.livelink import (
-    ARKIT_NAMES,
-    HEAD_AND_EYE_NAMES,
-    normalise_channel_name,
     parse_timecode,
     read_capture_csv,
     read_livelink_csv,
     read_time_csv,
     write_livelink_csv,
 )
+from dam_live.retarget import ARKIT_NAMES, HEAD_AND_EYE_NAMES
 
 GRID = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid-s1"
 
@@ -47,36 +45,6 @@ def test_arkit_names_follow_the_live_link_order():
     assert ARKIT_NAMES[21:23] == ("MouthLeft", "MouthRight")
     assert ARKIT_NAMES[51] == "TongueOut"
     assert len(HEAD_AND_EYE_NAMES) == 9
-
-
-@pytest.mark.parametrize(
-    "name, expected",
-    [
-        ("jawOpen", "JawOpen"),
-        ("JawOpen", "JawOpen"),
-        ("jaw_open", "JawOpen"),
-        (" JAWOPEN ", "JawOpen"),
-        ("mouthSmile_L", "MouthSmileLeft"),
-        ("eyeBlink_R", "EyeBlinkRight"),
-        ("mouthSmileLeft", "MouthSmileLeft"),
-        ("browOuterUp.R", "BrowOuterUpRight"),
-        ("tongueOut", "TongueOut"),
-        ("headYaw", "HeadYaw"),
-        ("NotAShape", "NotAShape"),
-        ("Custom_L", "Custom_L"),
-    ],
-)
-def test_normalise_channel_name(name, expected):
-    assert normalise_channel_name(name) == expected
-
-
-def test_every_arkit_name_survives_camel_case_and_side_suffixes():
-    for name in ARKIT_NAMES:
-        camel = name[0].lower() + name[1:]
-        assert normalise_channel_name(camel) == name
-        for side, short in (("Left", "_L"), ("Right", "_R")):
-            if name.endswith(side):
-                assert normalise_channel_name(camel[: -len(side)] + short) == name
 
 
 def test_parse_timecode():

@@ -7,13 +7,14 @@ import math
 import numpy as np
 import pytest
 
+from dam_live.errors import RenderError
 from dam_live.preview.mesh import (
     MORPH_CHANNELS,
     build_face_mesh,
     morph_index,
-    normalize_channel_name,
     weights_to_morph_vector,
 )
+from dam_live.retarget import normalise_channel_name
 
 REQUIRED = (
     "JawOpen MouthClose MouthFunnel MouthPucker MouthSmileLeft MouthSmileRight MouthStretchLeft "
@@ -129,7 +130,7 @@ def test_tongue_out_moves_the_tongue_tip_forward_only(mesh):
 
 
 def test_blend_checks_the_weight_count(mesh):
-    with pytest.raises(ValueError):
+    with pytest.raises(RenderError):
         mesh.blend(np.zeros(3))
 
 
@@ -145,7 +146,7 @@ def test_weights_to_morph_vector_clips_and_limits_mouth_close():
 
 
 def test_channel_names_are_normalised():
-    assert normalize_channel_name("mouthSmile_L") == "MouthSmileLeft"
-    assert normalize_channel_name("jawOpen") == "JawOpen"
-    assert normalize_channel_name("MouthRight") == "MouthRight"
+    assert normalise_channel_name("mouthSmile_L") == "MouthSmileLeft"
+    assert normalise_channel_name("jawOpen") == "JawOpen"
+    assert normalise_channel_name("MouthRight") == "MouthRight"
     assert morph_index(["x", "JawOpen", "jawOpen"]) == {1: 0}  # first spelling wins

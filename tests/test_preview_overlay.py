@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dam_live.errors import RenderError
 from dam_live.preview.overlay import (
     DEFAULT_OVERLAY_CHANNELS,
     draw_channel_bars,
@@ -44,7 +45,7 @@ def test_bar_length_follows_the_value_and_bad_values_show_empty():
 
 
 def test_values_and_names_must_match():
-    with pytest.raises(ValueError):
+    with pytest.raises(RenderError):
         draw_channel_bars([0.1], ["A", "B"], frame_height=200)
 
 

@@ -9,6 +9,7 @@ import pytest
 
 import dam_live.retarget as retarget_module
 from dam_live.errors import ConfigError
+from dam_live.phonemes import OCULUS_VISEMES
 from dam_live.retarget import (
     ARKIT_CAMEL_NAMES,
     ARKIT_NAMES,
@@ -18,11 +19,11 @@ from dam_live.retarget import (
     VRM0_NAMES,
     VRM1_NAMES,
     Retargeter,
+    arkit_name,
     get_preset,
     load_mapping,
-    normalize_arkit_name,
+    normalise_channel_name,
 )
-from dam_live.phonemes import OCULUS_VISEMES
 
 MOUTH = ["JawOpen", "MouthClose", "MouthFunnel", "MouthPucker", "MouthSmileLeft",
          "MouthSmileRight", "MouthStretchLeft", "MouthStretchRight", "MouthPressLeft",
@@ -54,8 +55,38 @@ def frame(channels, **values):
         ("", None),
     ],
 )
-def test_normalize_arkit_name(spelling, name):
-    assert normalize_arkit_name(spelling) == name
+def test_arkit_name(spelling, name):
+    assert arkit_name(spelling) == name
+
+
+@pytest.mark.parametrize(
+    "name, expected",
+    [
+        ("jawOpen", "JawOpen"),
+        ("JawOpen", "JawOpen"),
+        ("jaw_open", "JawOpen"),
+        (" JAWOPEN ", "JawOpen"),
+        ("mouthSmile_L", "MouthSmileLeft"),
+        ("eyeBlink_R", "EyeBlinkRight"),
+        ("mouthSmileLeft", "MouthSmileLeft"),
+        ("browOuterUp.R", "BrowOuterUpRight"),
+        ("tongueOut", "TongueOut"),
+        ("headYaw", "HeadYaw"),
+        ("NotAShape", "NotAShape"),
+        ("Custom_L", "Custom_L"),
+    ],
+)
+def test_normalise_channel_name(name, expected):
+    assert normalise_channel_name(name) == expected
+
+
+def test_every_arkit_name_survives_camel_case_and_side_suffixes():
+    for name in ARKIT_NAMES:
+        camel = name[0].lower() + name[1:]
+        assert normalise_channel_name(camel) == name
+        for side, short in (("Left", "_L"), ("Right", "_R")):
+            if name.endswith(side):
+                assert normalise_channel_name(camel[: -len(side)] + short) == name
 
 
 def test_name_sets():
@@ -75,7 +106,7 @@ def test_arkit_identity_from_any_subset_and_order(rng):
     assert r.targets == ARKIT_NAMES and out.shape == (52,)
     expected = np.zeros(52)
     for name, value in zip(channels, values):
-        expected[ARKIT_NAMES.index(normalize_arkit_name(name))] = value
+        expected[ARKIT_NAMES.index(arkit_name(name))] = value
     np.testing.assert_array_equal(out, expected)
     camel = Retargeter(channels, "arkit_camel")
     assert camel.as_dict(camel.apply(values))["jawOpen"] == values[1]

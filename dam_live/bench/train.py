@@ -6,6 +6,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ..errors import ConfigError
+
 __all__ = ["default_data_path", "measure_training_speed"]
 
 
@@ -58,7 +60,7 @@ def measure_training_speed(
     from ..train.fit import FIT_DEFAULTS, fit_dam, fit_settings
 
     if recipe not in ("default_model", "cli"):
-        raise ValueError(f"recipe must be 'default_model' or 'cli', got {recipe!r}")
+        raise ConfigError(f"recipe must be 'default_model' or 'cli', got {recipe!r}")
     chosen = fit_settings(load_default_model()) if recipe == "default_model" else dict(FIT_DEFAULTS)
     chosen.update(settings)
 

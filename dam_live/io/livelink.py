@@ -26,7 +26,6 @@ the problem (missing columns, a bad timecode, NaN, times going backwards).
 from __future__ import annotations
 
 import csv
-import functools
 import io
 import logging
 import math
@@ -38,14 +37,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError
-# ARKIT_NAMES (the 52 blend shapes in Live Link Face order) is re-exported:
-# one definition, in retarget.
-from ..retarget import ARKIT_NAMES, normalize_arkit_name
+from ..retarget import ARKIT_NAMES, normalise_channel_name
 
 __all__ = [
-    "ARKIT_NAMES",
-    "HEAD_AND_EYE_NAMES",
-    "normalise_channel_name",
     "parse_timecode",
     "read_livelink_csv",
     "read_time_csv",
@@ -56,18 +50,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-#: The nine head and eye rotations that follow the blend shapes in a Live
-#: Link Face packet (and CSV export). Not blend shapes: read only on request.
-HEAD_AND_EYE_NAMES: tuple[str, ...] = (
-    "HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll",
-    "RightEyeYaw", "RightEyePitch", "RightEyeRoll",
-)  # fmt: skip
-
 _ARKIT_SET = frozenset(ARKIT_NAMES)
-# Lower case, separators removed -> canonical spelling (head and eye names;
-# the blend shapes go through retarget.normalize_arkit_name).
-_ROTATION_KEYS = {name.lower(): name for name in HEAD_AND_EYE_NAMES}
-_SEPARATORS = re.compile(r"[^0-9a-z]")
 
 _TIMECODE = re.compile(r"^\s*(\d+):(\d{1,2}):(\d{1,2})[:;](\d+)(?:\.(\d+))?\s*$")
 _COUNT_COLUMNS = frozenset({"blendshapecount"})
@@ -75,23 +58,6 @@ _TIME_COLUMNS = {"time": 1.0, "t": 1.0, "time_s": 1.0, "seconds": 1.0, "time_ms"
 # Timecode rates cameras and phones use; a guess picks the smallest above
 # the largest frame number when no second boundary is seen.
 _STANDARD_RATES = (24, 25, 30, 48, 50, 60, 72, 90, 100, 120, 240)
-
-
-@functools.lru_cache(maxsize=1024)
-def normalise_channel_name(name: str) -> str:
-    """The ARKit PascalCase spelling of a blend-shape (or head/eye) name.
-
-    Handles PascalCase (``"JawOpen"``), camelCase (``"jawOpen"``), snake
-    and other separators (``"jaw_open"``) and side suffixes
-    (``"mouthSmile_L"`` -> ``"MouthSmileLeft"``, ``"eyeBlink_R"`` ->
-    ``"EyeBlinkRight"``). A name that is not an ARKit shape or a head/eye
-    rotation is returned stripped but otherwise unchanged.
-    """
-    arkit = normalize_arkit_name(name)
-    if arkit is not None:
-        return arkit
-    stripped = name.strip()
-    return _ROTATION_KEYS.get(_SEPARATORS.sub("", stripped.lower()), stripped)
 
 
 def parse_timecode(text: str, fps: float) -> float:

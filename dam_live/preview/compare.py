@@ -415,8 +415,8 @@ def build_comparison(
         The utterance was training data of the model or of the baseline.
     """
     from ..train.evaluate import predict_offline
-    from ..train.split import DEFAULT_TEST_FRACTION, split_uids
     from ..train.fit import common_channels, fit_settings
+    from ..train.split import DEFAULT_TEST_FRACTION, split_uids
 
     say = log or (lambda line: None)
     _check_name(baseline)

@@ -33,6 +33,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import RenderError
+from ..retarget import normalise_channel_name
+
 __all__ = [
     "MORPH_CHANNELS",
     "MATERIAL_FACE",
@@ -241,7 +244,7 @@ class FaceMesh:
         """
         w = np.asarray(morph_weights, dtype=np.float32)
         if w.shape != (len(self.morph_names),):
-            raise ValueError(f"expected {len(self.morph_names)} morph weights, got shape {w.shape}")
+            raise RenderError(f"expected {len(self.morph_names)} morph weights, got shape {w.shape}")
         return self.positions + np.tensordot(w, self.morph_positions, axes=1)
 
 
@@ -284,21 +287,12 @@ def weights_to_morph_vector(
     return out
 
 
-def normalize_channel_name(name: str) -> str:
-    """``"mouthSmile_L"``, ``"mouthSmileLeft"`` -> ``"MouthSmileLeft"``."""
-    name = str(name).strip()
-    for suffix, side in (("_L", "Left"), ("_R", "Right"), ("_l", "Left"), ("_r", "Right")):
-        if name.endswith(suffix):
-            name = name[: -len(suffix)] + side
-    return name[:1].upper() + name[1:]
-
-
 def morph_index(channels: "tuple[str, ...] | list[str]") -> dict[int, int]:
     """``column -> morph index`` for the *channels* that have a morph target."""
     lookup = {name: k for k, name in enumerate(MORPH_CHANNELS)}
     found: dict[int, int] = {}
     for column, name in enumerate(channels):
-        k = lookup.get(normalize_channel_name(name))
+        k = lookup.get(normalise_channel_name(name))
         if k is not None and k not in found.values():
             found[column] = k
     return found

@@ -13,6 +13,9 @@ from typing import Sequence
 
 import numpy as np
 
+from ..errors import RenderError
+from ..retarget import normalise_channel_name
+
 __all__ = [
     "DEFAULT_OVERLAY_CHANNELS",
     "draw_channel_bars",
@@ -55,9 +58,7 @@ def pick_overlay_channels(
     channels: Sequence[str], wanted: Sequence[str] = DEFAULT_OVERLAY_CHANNELS
 ) -> list[int]:
     """Columns of *channels* to show, in the order of *wanted*."""
-    from .mesh import normalize_channel_name
-
-    lookup = {normalize_channel_name(c): i for i, c in enumerate(channels)}
+    lookup = {normalise_channel_name(c): i for i, c in enumerate(channels)}
     return [lookup[name] for name in wanted if name in lookup]
 
 
@@ -95,7 +96,7 @@ def draw_channel_bars(
     from PIL import Image, ImageDraw
 
     if len(values) != len(names):
-        raise ValueError(f"{len(values)} values for {len(names)} names")
+        raise RenderError(f"{len(values)} values for {len(names)} names")
     names = [short_label(n) for n in names]
     text = max(8, int(round(frame_height / 52)))
     row = int(text * 1.4)

@@ -1,7 +1,11 @@
 """The interactive preview window (moderngl-window).
 
 :func:`run_window` opens a window and plays a weight sequence on the
-window's timer. It needs a display: without one it raises
+window's timer: by default the wall clock from when the window opens; give
+``timer=ClockTimer(clock)`` to follow another clock — any object with a
+``now()`` method in seconds (the :class:`~dam_live.live.clock.Clock`
+protocol), such as an audio player's position, so the mouth stays on the
+sound. It needs a display: without one it raises
 :class:`~dam_live.errors.RenderError` telling the user to use
 ``--headless`` or set ``DISPLAY``. :func:`make_window_config` builds the
 ``WindowConfig`` class on its own, so it can be driven by moderngl-window's
@@ -17,13 +21,14 @@ import logging
 import math
 import os
 import sys
+import time
 from typing import Sequence
 
 import numpy as np
 
 from ..errors import RenderError
 
-__all__ = ["check_display", "frame_index", "make_window_config", "run_window"]
+__all__ = ["ClockTimer", "check_display", "frame_index", "make_window_config", "run_window"]
 
 logger = logging.getLogger(__name__)
 
@@ -43,6 +48,99 @@ def check_display(environ: "dict[str, str] | None" = None, *, platform: str = sy
             )
 
 
+class ClockTimer:
+    """A moderngl-window timer whose time comes from a clock.
+
+    moderngl-window asks its timer for the time of every frame it draws;
+    this one answers ``clock.now() - start`` (seconds), so the window shows
+    what the clock says: the wall clock (:func:`time.monotonic`, the
+    default), a :class:`~dam_live.live.clock.ManualClock` in tests, or the
+    playback position of an audio file. Pausing freezes the time shown;
+    resuming continues from there (the paused span is skipped); setting
+    :attr:`time` seeks.
+
+    It has the methods of ``moderngl_window.timers.base.BaseTimer`` (start,
+    pause, toggle_pause, stop, next_frame, time, fps) without importing
+    moderngl-window.
+
+    Parameters
+    ----------
+    clock : object with ``now() -> float``, optional
+        Seconds; monotonic. Default: :func:`time.monotonic`.
+    """
+
+    def __init__(self, clock=None) -> None:
+        self._now = time.monotonic if clock is None else clock.now
+        self._start: float | None = None
+        self._paused_at: float | None = None
+        self._offset = 0.0
+        self._last = 0.0
+        self._frames = 0
+        self._fps = 0.0
+
+    @property
+    def is_paused(self) -> bool:
+        return self._paused_at is not None
+
+    @property
+    def is_running(self) -> bool:
+        return self._paused_at is None
+
+    @property
+    def time(self) -> float:
+        """Seconds shown (0 before :meth:`start`)."""
+        if self._start is None:
+            return 0.0
+        now = self._paused_at if self._paused_at is not None else self._now()
+        return now - self._start - self._offset
+
+    @time.setter
+    def time(self, value: float) -> None:
+        self._offset += self.time - max(0.0, float(value))
+
+    @property
+    def fps(self) -> float:
+        return self._fps
+
+    @property
+    def fps_average(self) -> float:
+        shown = self.time
+        return self._frames / shown if self._frames and shown > 0 else 0.0
+
+    def next_frame(self) -> tuple[float, float]:
+        """(time, seconds since the previous frame); once per drawn frame."""
+        self._frames += 1
+        current = self.time
+        delta, self._last = current - self._last, current
+        self._fps = 1.0 / delta if delta > 0 else 0.0
+        return current, delta
+
+    def start(self) -> None:
+        """Start, or resume after :meth:`pause`."""
+        if self._start is None:
+            self._start = self._now()
+            self._last = 0.0
+        elif self._paused_at is not None:
+            self._offset += self._now() - self._paused_at
+            self._paused_at = None
+
+    def pause(self) -> None:
+        if self._start is not None and self._paused_at is None:
+            self._paused_at = self._now()
+
+    def toggle_pause(self) -> None:
+        if self.is_paused:
+            self.start()
+        else:
+            self.pause()
+
+    def stop(self) -> tuple[float, float]:
+        """(time shown, seconds since start)."""
+        if self._start is None:
+            return 0.0, 0.0
+        return self.time, self._now() - self._start
+
+
 def frame_index(time_s: float, *, fps: float, frame_count: int, loop: bool = True) -> int:
     """Row of a ``frame_count``-frame sequence to show at *time_s* seconds.
 
@@ -50,7 +148,7 @@ def frame_index(time_s: float, *, fps: float, frame_count: int, loop: bool = Tru
     sequence starts over (``loop``) or holds its last frame.
     """
     if frame_count < 1:
-        raise ValueError("frame_count must be at least 1")
+        raise RenderError("frame_count must be at least 1")
     if not math.isfinite(time_s) or time_s < 0:
         return 0
     i = int(math.floor(time_s * fps + 1e-9))
@@ -170,11 +268,13 @@ def run_window(
     title: str = "dam-live preview",
     overlay: bool = True,
     window: str = "pyglet",
+    timer: ClockTimer | None = None,
 ) -> None:
     """Open a window and play *weights* until it is closed (blocking).
 
     *window* is a moderngl-window backend name (``pyglet``, ``glfw``,
-    ``sdl2``, ...; default ``pyglet``).
+    ``sdl2``, ...; default ``pyglet``). *timer* gives the time of each
+    frame (default ``ClockTimer()``: seconds since the window opened).
 
     Raises
     ------
@@ -201,10 +301,8 @@ def run_window(
         raise RenderError(
             f"could not open a {window} window ({error}); use --headless --out PATH instead"
         ) from None
-    from moderngl_window.timers.clock import Timer
-
     mglw.activate_context(window=wnd)
-    config = config_cls(ctx=wnd.ctx, wnd=wnd, timer=Timer())
+    config = config_cls(ctx=wnd.ctx, wnd=wnd, timer=timer if timer is not None else ClockTimer())
     wnd.config = config
     try:
         mglw.run_window_config_instance(config)
