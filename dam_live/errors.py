@@ -14,7 +14,8 @@ so a caller (a server loop, say) can catch them all in one place::
     ├── ProtocolError     a wire message is malformed or too large
     ├── ConfigError       a configuration file or command-line value is invalid
     ├── TTSError          speech synthesis failed
-    └── RenderError       the preview could not render
+    ├── RenderError       the preview could not render
+    └── BenchmarkError    a benchmark could not run (its peer process failed)
 
 Messages say what was wrong and, where possible, how to fix it.
 """
@@ -34,6 +35,7 @@ __all__ = [
     "ConfigError",
     "TTSError",
     "RenderError",
+    "BenchmarkError",
 ]
 
 
@@ -103,3 +105,8 @@ class TTSError(DamLiveError):
 
 class RenderError(DamLiveError):
     """The preview could not create a GL context or render."""
+
+
+class BenchmarkError(DamLiveError):
+    """A benchmark could not run: a helper process it starts (the loopback
+    peer of ``dam-live bench --live``) did not answer or failed."""

@@ -69,13 +69,12 @@ import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal, Mapping, Sequence
+from typing import Any, Literal, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from .errors import ModelError
+from .errors import ModelError, PhonemeError
 from .phonemes import PHONEMES, SILENCE, VOWELS, canonical, phoneme_to_oculus
-from .errors import PhonemeError
 
 __all__ = [
     "FORMAT_NAME",
@@ -84,6 +83,7 @@ __all__ = [
     "DOMINANCE_SHAPES",
     "DEFAULT_MEAN_DURATION",
     "DamModel",
+    "KernelArgs",
     "load_model",
     "load_default_model",
     "default_model_path",
@@ -99,6 +99,31 @@ DEFAULT_MEAN_DURATION = 0.08
 _DEFAULT_MODEL_FILE = "default.json"
 
 OutputForm = Literal["sum", "normalised"]
+
+
+class KernelArgs(NamedTuple):
+    """A model in the form the evaluation kernels take (:mod:`dam_live.kernels`).
+
+    Made by :meth:`DamModel.kernel_args` (consistent by construction) and
+    passed whole to :func:`dam_live.kernels.evaluate_block` and
+    :func:`~dam_live.kernels.evaluate_streams`; the fields are in the order
+    of the kernels' signatures. Arrays are float64, C-contiguous and
+    writable (numba's signatures take mutable arrays): do not modify them.
+    Plain NumPy and Python values, so loading a model imports no numba.
+    """
+
+    coef: np.ndarray  # [shape=(K, M+1, C)]
+    span_before: np.ndarray  # [shape=(K, C)], sigma for t <= mu
+    span_after: np.ndarray  # [shape=(K, C)], sigma for t > mu
+    weight: np.ndarray  # [shape=(K, C)], dominance weights
+    truncation: float  # spans
+    epsilon: float
+    reach: float  # seconds: truncation * max span * duration cap
+    normalised: bool  # output form
+    shared_span: bool  # every channel of a class has the same span (each side)
+    hold_ends: bool
+    laplace: bool  # exponential dominance
+    rest: np.ndarray  # [shape=(C,)]
 
 
 @dataclass(frozen=True, eq=False)
@@ -192,6 +217,32 @@ class DamModel:
         """Seconds before its centre an instance can influence frames, at most:
         ``truncation * max_sigma * duration_cap``."""
         return self.truncation * self.max_span() * self.duration_cap
+
+    def kernel_args(self) -> KernelArgs:
+        """The model's arrays and scalars as the evaluation kernels take them
+        (made once per model, then cached)."""
+        cached = self.__dict__.get("_kernel_args")
+        if cached is not None:
+            return cached
+        before, after = self.span_arrays()
+        # Spans per class (not per channel), symmetric or not: one exp per instance.
+        shared = bool(np.all(before == before[:, :1]) and np.all(after == after[:, :1]))
+        args = KernelArgs(
+            coef=np.array(self.coefficients, dtype=np.float64, order="C"),  # a writable copy
+            span_before=before,
+            span_after=after,
+            weight=self.weight_array(),
+            truncation=float(self.truncation),
+            epsilon=float(self.epsilon),
+            reach=float(self.reach()),
+            normalised=self.output_form == "normalised",
+            shared_span=shared,
+            hold_ends=bool(self.hold_ends),
+            laplace=self.dominance == "exponential",
+            rest=np.array(self.rest_pose, dtype=np.float64),
+        )
+        object.__setattr__(self, "_kernel_args", args)  # frozen dataclass
+        return args
 
     def phoneme_class_table(self) -> np.ndarray:
         """int32 [shape=(len(PHONEMES),)]: class index for every canonical phoneme."""

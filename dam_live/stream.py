@@ -46,12 +46,11 @@ from typing import Iterable, Literal, Sequence
 
 import numpy as np
 
-from . import kernels
 from .errors import DamLiveError, EventError
 from .events import PhonemeEvent
+from .kernels import evaluate_block, evaluate_streams
 from .model import DamModel
 from .phonemes import SILENCE, PhonemeMapper
-from .synth import model_kernel_args
 from .timeline import GAP_TOLERANCE, OVERLAP_TOLERANCE
 
 __all__ = ["StreamingEvaluator", "StreamBank"]
@@ -142,7 +141,7 @@ class StreamingEvaluator:
         self.fade_length = float(fade_length)
         self.capacity = capacity
         self._mapper = PhonemeMapper(on_unknown=on_unknown)
-        self._args = model_kernel_args(model)
+        self._args = model.kernel_args()
         before, after = model.span_arrays()
         # Per class: how far past its centre an instance reaches, in capped durations.
         self._class_reach = model.truncation * np.maximum(before.max(axis=1), after.max(axis=1))
@@ -342,11 +341,9 @@ class StreamingEvaluator:
 
     # -- internals -----------------------------------------------------------
     def _evaluate(self, times: np.ndarray, out: np.ndarray) -> None:
-        s, a, n = self._slots, self._args, int(self._slots.count[0])
-        kernels.evaluate_block(
-            times, s.cls[:n], s.mu[:n], s.dur[:n], s.dspan[:n], s.fade[:n], self.fade_length,
-            a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"], a["epsilon"],
-            a["reach"], a["normalised"], a["shared_span"], a["hold_ends"], a["laplace"], a["rest"], out,
+        s, n = self._slots, int(self._slots.count[0])
+        evaluate_block(
+            self._args, times, s.cls[:n], s.mu[:n], s.dur[:n], s.dspan[:n], s.fade[:n], self.fade_length, out
         )
 
     def _advance(self, first: float, last: float) -> None:
@@ -482,7 +479,7 @@ class StreamBank:
             )
             for i in range(n_streams)
         ]
-        self._args = model_kernel_args(model)
+        self._args = model.kernel_args()
         self._prune_at = self.streams[0]._prune_at
         self._out = np.empty((n_streams, model.n_channels))
 
@@ -507,11 +504,8 @@ class StreamBank:
         for i in np.flatnonzero(need):
             self.streams[i]._advance(float(times[i]), float(times[i]))
         np.maximum(arrays["latest"], times, out=arrays["latest"])
-        counts = arrays["count"]
-        a = self._args
-        kernels.evaluate_streams(
-            times, counts, arrays["cls"], arrays["mu"], arrays["dur"], arrays["dspan"], arrays["fade"],
-            self.streams[0].fade_length, a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"],
-            a["epsilon"], a["reach"], a["normalised"], a["shared_span"], a["hold_ends"], a["laplace"], a["rest"], self._out,
+        evaluate_streams(
+            self._args, times, arrays["count"], arrays["cls"], arrays["mu"], arrays["dur"], arrays["dspan"],
+            arrays["fade"], self.streams[0].fade_length, self._out,
         )
         return self._out

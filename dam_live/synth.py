@@ -13,6 +13,7 @@ import numpy as np
 
 from .errors import DamLiveError, EventError
 from .events import PhonemeEvent
+from .kernels import evaluate_block
 from .model import DamModel
 from .timeline import Instances, instances_from_events
 
@@ -20,36 +21,9 @@ __all__ = [
     "synthesize",
     "evaluate_instances",
     "frame_times",
-    "model_kernel_args",
 ]
 
 logger = logging.getLogger(__name__)
-
-
-def model_kernel_args(model: DamModel) -> dict:
-    """The model's arrays and scalars in the form the kernels take (cached per model)."""
-    cached = getattr(model, "_kernel_args", None)
-    if cached is not None:
-        return cached
-    before, after = model.span_arrays()
-    # Spans per class (not per channel), symmetric or not: one exp per instance.
-    shared = bool(np.all(before == before[:, :1]) and np.all(after == after[:, :1]))
-    args = {
-        "coef": np.array(model.coefficients, dtype=np.float64, order="C"),  # writable copy: numba signatures take mutable arrays
-        "span_before": before,
-        "span_after": after,
-        "weight": model.weight_array(),
-        "truncation": float(model.truncation),
-        "epsilon": float(model.epsilon),
-        "reach": float(model.truncation * model.max_span() * model.duration_cap),
-        "normalised": model.output_form == "normalised",
-        "shared_span": shared,
-        "hold_ends": bool(model.hold_ends),
-        "laplace": model.dominance == "exponential",
-        "rest": np.array(model.rest_pose, dtype=np.float64),
-    }
-    object.__setattr__(model, "_kernel_args", args)
-    return args
 
 
 def frame_times(duration: float, fps: float, *, start: float = 0.0) -> np.ndarray:
@@ -74,16 +48,11 @@ def evaluate_instances(
         raise EventError("times must be sorted (non-decreasing)")
     if not np.all(np.isfinite(times)):
         raise EventError("times must be finite")
-    from . import kernels  # here, not at import: loading a model needs no numba
-
-    a = model_kernel_args(model)
     out = np.empty((times.size, model.n_channels))
-    kernels.evaluate_block(
-        times, np.ascontiguousarray(instances.cls, np.int32), np.ascontiguousarray(instances.mu),
-        np.ascontiguousarray(instances.dur), np.ascontiguousarray(instances.dspan),
-        np.ascontiguousarray(instances.fade), float(fade_length), a["coef"], a["span_before"],
-        a["span_after"], a["weight"], a["truncation"], a["epsilon"], a["reach"], a["normalised"],
-        a["shared_span"], a["hold_ends"], a["laplace"], a["rest"], out,
+    evaluate_block(
+        model.kernel_args(), times, np.ascontiguousarray(instances.cls, np.int32),
+        np.ascontiguousarray(instances.mu), np.ascontiguousarray(instances.dur),
+        np.ascontiguousarray(instances.dspan), np.ascontiguousarray(instances.fade), float(fade_length), out,
     )
     return out
 

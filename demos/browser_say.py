@@ -25,6 +25,7 @@ import argparse
 import functools
 import http.server
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -57,8 +58,6 @@ def host_port(text: str, what: str) -> tuple[str, int]:
 
 
 def free_port(host: str) -> int:
-    import socket
-
     with socket.socket() as probe:
         probe.bind((host, 0))
         return probe.getsockname()[1]

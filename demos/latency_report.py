@@ -13,7 +13,7 @@ What is measured:
                       frame of live-like speech (phonemes pushed lookahead
                       early), for a 52-channel ARKit model and the embedded
                       default model: the full percentile curve.
-  core benchmarks     dam_live.bench.run_core_benchmarks (offline synthesis,
+  core benchmarks     dam_live.bench.core.run_core_benchmarks (offline synthesis,
                       streaming p50/p99, many streams, first frame), unless
                       --smoke.
   live benchmarks     dam_live.bench.live.run_live_benchmarks over loopback
@@ -43,37 +43,21 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
+# dam_live (numba) and matplotlib are imported in the functions that use
+# them, so that --help answers at once.
 
 #: Percentiles of the per-frame latency curve (100 = the maximum).
 PERCENTILES = (50.0, 75.0, 90.0, 95.0, 99.0, 99.9, 100.0)
 
 
 def frame_latency_distribution(model, *, seconds: float, fps: float = 60.0, lookahead: float = 0.1) -> dict:
-    """Per-frame latency of the streaming API, as percentiles in microseconds.
-
-    Phonemes from dam_live.bench.speech_events are pushed when they come
-    within *lookahead* of the frame time, as a live server does.
-    """
+    """Per-frame latency of the streaming API, as percentiles in microseconds
+    (the frames of :func:`dam_live.bench.core.frame_latencies`)."""
     import numpy as np
 
-    from dam_live.bench.core import speech_events
-    from dam_live.stream import StreamingEvaluator
+    from dam_live.bench.core import frame_latencies
 
-    events = speech_events(seconds)
-    StreamingEvaluator(model).frame(0.0)  # compile / load outside the timing
-    stream = StreamingEvaluator(model)
-    pushed = 0
-    clock = time.perf_counter_ns
-    latencies = np.empty(int(seconds * fps))
-    for i in range(latencies.size):
-        t = i / fps
-        while pushed < len(events) and events[pushed].start <= t + lookahead:
-            stream.push(events[pushed])
-            pushed += 1
-        begin = clock()
-        stream.frame(t)
-        latencies[i] = clock() - begin
-    us = latencies / 1000.0
+    us = frame_latencies(model, seconds=seconds, fps=fps, lookahead=lookahead)
     return {
         "frames": int(us.size),
         "channels": int(model.n_channels),
@@ -83,7 +67,7 @@ def frame_latency_distribution(model, *, seconds: float, fps: float = 60.0, look
 
 
 def run(args: argparse.Namespace) -> dict:
-    from dam_live.bench.core import synthetic_model
+    from dam_live.bench.core import run_core_benchmarks, synthetic_model
     from dam_live.model import load_default_model
 
     say = (lambda message: print(f"latency_report: {message} ...", file=sys.stderr, flush=True))
@@ -104,8 +88,6 @@ def run(args: argparse.Namespace) -> dict:
         "default model": frame_latency_distribution(load_default_model(), seconds=seconds),
     }
     if not args.smoke:
-        from dam_live.bench.core import run_core_benchmarks
-
         report["core"] = run_core_benchmarks(quick=args.quick, progress=say)
     if not args.no_live:
         try:

@@ -43,6 +43,9 @@ import threading
 import time
 from pathlib import Path
 
+from pythonosc.dispatcher import Dispatcher
+from pythonosc.osc_server import ThreadingOSCUDPServer
+
 ROOT = Path(__file__).resolve().parents[1]
 BLEND_VAL = "/VMC/Ext/Blend/Val"
 BLEND_APPLY = "/VMC/Ext/Blend/Apply"
@@ -63,9 +66,6 @@ class PrintingReceiver:
     """
 
     def __init__(self, *, host: str = "127.0.0.1", port: int = 39539, shown: int = 4, every: int = 3, out=None) -> None:
-        from pythonosc.dispatcher import Dispatcher
-        from pythonosc.osc_server import ThreadingOSCUDPServer
-
         self.shown, self.every, self.out = shown, every, out or sys.stdout
         self.pending: dict[str, float] = {}
         self.frames = 0

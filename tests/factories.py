@@ -83,3 +83,26 @@ def probe_streams(path) -> dict:
         capture_output=True, text=True, check=True, timeout=60,
     )  # fmt: skip
     return {s["codec_type"]: s for s in json.loads(probe.stdout)["streams"]}
+
+
+def write_pcm_wav(path, samples, rate: int, width: int = 2) -> None:
+    """Write float samples in [-1, 1] [shape=(N,) or (N, channels)] as integer
+    PCM WAV of *width* bytes with the stdlib (an oracle independent of
+    dam_live.io.wav)."""
+    import wave
+
+    samples = np.atleast_2d(np.asarray(samples, dtype=np.float64).T).T
+    scale = float(1 << (8 * width - 1))
+    ints = np.clip(np.rint(samples * scale), -scale, scale - 1).astype(np.int64)
+    if width == 1:
+        raw = (ints + 128).astype(np.uint8).tobytes()
+    elif width == 3:
+        little = ints.reshape(-1).astype("<i4").view(np.uint8).reshape(-1, 4)[:, :3]
+        raw = little.tobytes()
+    else:
+        raw = ints.astype(f"<i{width}").tobytes()
+    with wave.open(str(path), "wb") as handle:
+        handle.setnchannels(samples.shape[1])
+        handle.setsampwidth(width)
+        handle.setframerate(rate)
+        handle.writeframes(raw)

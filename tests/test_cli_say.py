@@ -4,62 +4,30 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import re
-import selectors
-import subprocess
-import sys
+import signal
 import threading
-import time
 import wave
-from pathlib import Path
 
 import pytest
+from procs import read_stderr_until, start_dam_live as start
+from pythonosc.dispatcher import Dispatcher
+from pythonosc.osc_server import ThreadingOSCUDPServer
+from websockets.asyncio.client import connect
+from websockets.exceptions import ConnectionClosed
 
-from dam_live.sources.espeak import espeak_available
 from dam_live.model import load_default_model
+from dam_live.sources.espeak import espeak_available
+from dam_live.wire.frames import decode_audio_message
 
-ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [
     pytest.mark.network,
     pytest.mark.skipif(not espeak_available(), reason="libespeak-ng is not installed"),
 ]
 
 
-def start(*args: str) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.Popen(
-        [sys.executable, "-m", "dam_live", *args],
-        cwd=ROOT, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-    )
-
-
-def read_stderr_until(proc: subprocess.Popen, pattern: str, timeout: float = 30.0) -> tuple[re.Match, str]:
-    selector = selectors.DefaultSelector()
-    selector.register(proc.stderr, selectors.EVENT_READ)
-    seen = ""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if not selector.select(timeout=0.2):
-            if proc.poll() is not None:
-                break
-            continue
-        line = proc.stderr.readline().decode("utf-8", "replace")
-        if not line:
-            break
-        seen += line
-        match = re.search(pattern, line)
-        if match:
-            return match, seen
-    proc.kill()
-    raise AssertionError(f"no line matching {pattern!r}; stderr so far:\n{seen}")
-
-
 class VmcReceiver:
     def __init__(self) -> None:
-        from pythonosc.dispatcher import Dispatcher
-        from pythonosc.osc_server import ThreadingOSCUDPServer
-
         self.values: dict[str, list[float]] = {}
         dispatcher = Dispatcher()
         dispatcher.map("/VMC/Ext/Blend/Val", lambda address, name, value: self.values.setdefault(name, []).append(value))
@@ -73,9 +41,6 @@ class VmcReceiver:
 
 
 async def collect_until_closed(url: str) -> list[dict]:
-    from websockets.asyncio.client import connect
-    from websockets.exceptions import ConnectionClosed
-
     frames = []
     async with connect(url) as client:
         try:
@@ -141,9 +106,6 @@ def test_say_nothing_is_a_clean_error():
 
 async def collect_messages(url: str, *, until_type: str | None = None, on_audio=None) -> list[dict]:
     """Every JSON message until the server closes (or one of type *until_type*)."""
-    from websockets.asyncio.client import connect
-    from websockets.exceptions import ConnectionClosed
-
     messages = []
     async with connect(url, max_size=None) as client:
         try:
@@ -160,8 +122,6 @@ async def collect_messages(url: str, *, until_type: str | None = None, on_audio=
 
 
 def test_say_sends_the_speech_audio_to_ws_clients(tmp_path):
-    from dam_live.wire.frames import decode_audio_message
-
     wav_path = tmp_path / "out.wav"
     proc = start("say", "Hello, my name is map.", "--ws", "127.0.0.1:0", "--wait-client", "20", "--quiet",
                  "--wav", str(wav_path))  # --audio auto: to the WebSocket clients
@@ -203,8 +163,6 @@ def test_say_local_audio_sends_no_audio_message():
 
 
 def test_ctrl_c_is_a_barge_in_with_audio_stop():
-    import signal
-
     text = "This is a long sentence that keeps going so that there is time to interrupt it politely."
     proc = start("say", text, "--ws", "127.0.0.1:0", "--wait-client", "20", "--quiet")
     try:

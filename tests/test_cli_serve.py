@@ -4,54 +4,26 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
-import re
-import selectors
 import signal
 import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
+from procs import read_stderr_until, start_dam_live as start
+from pythonosc.dispatcher import Dispatcher
+from pythonosc.osc_server import ThreadingOSCUDPServer
+from websockets.asyncio.client import connect
 
 from dam_live.cli import build_parser
+from dam_live.cli.serve import config_from_args
 from dam_live.errors import ConfigError
+from dam_live.live.clock import ManualClock
+from dam_live.live.outputs import VmcOutput, VRChatOutput, WebSocketOutput
+from dam_live.live.server import build_server
 from dam_live.model import load_default_model
 
-ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.network
-
-
-def start(*args: str, stdin=subprocess.DEVNULL) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.Popen(
-        [sys.executable, "-m", "dam_live", *args],
-        cwd=ROOT, env=env, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-    )
-
-
-def read_stderr_until(proc: subprocess.Popen, pattern: str, timeout: float = 30.0) -> tuple[re.Match, str]:
-    """Read the child's stderr line by line until *pattern* matches."""
-    selector = selectors.DefaultSelector()
-    selector.register(proc.stderr, selectors.EVENT_READ)
-    seen = ""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if not selector.select(timeout=0.2):
-            if proc.poll() is not None:
-                break
-            continue
-        line = proc.stderr.readline().decode("utf-8", "replace")
-        if not line:
-            break
-        seen += line
-        match = re.search(pattern, line)
-        if match:
-            return match, seen
-    proc.kill()
-    raise AssertionError(f"no line matching {pattern!r}; stderr so far:\n{seen}")
 
 
 def stop(proc: subprocess.Popen, sig: int) -> tuple[int, str]:
@@ -66,9 +38,6 @@ def stop(proc: subprocess.Popen, sig: int) -> tuple[int, str]:
 
 class VmcReceiver:
     def __init__(self) -> None:
-        from pythonosc.dispatcher import Dispatcher
-        from pythonosc.osc_server import ThreadingOSCUDPServer
-
         self.jaw: list[float] = []
         dispatcher = Dispatcher()
         dispatcher.map("/VMC/Ext/Blend/Val", lambda address, name, value: self.jaw.append(value) if name == "JawOpen" else None)
@@ -87,8 +56,6 @@ WORD = {"type": "phonemes", "id": 1, "phonemes": [
 
 
 async def speak_and_collect(url: str, *, stream: str | None = None, seconds: float = 1.2) -> tuple[list[dict], list[dict]]:
-    from websockets.asyncio.client import connect
-
     frames, replies = [], []
     async with connect(url) as client:
         utterance = {"type": "utterance", "start": "now"}
@@ -187,8 +154,12 @@ def test_serve_bad_config_is_a_clean_error(tmp_path):
 
 
 def test_flags_build_streams_and_outputs():
-    from dam_live.cli.serve import build
-    from dam_live.live.runner import VmcOutput, VRChatOutput, WebSocketOutput
+    def build(args):
+        """(config, stream specs, the WebSocket output) as serve makes them (nothing is opened)."""
+        config = config_from_args(args)
+        server = build_server(config, clock=ManualClock())
+        (ws_output,) = server.ws_outputs or [None]
+        return config, server.runner.specs, ws_output
 
     args = build_parser().parse_args([
         "serve", "--ws", ":9999", "--vmc", "127.0.0.1:39540", "--vmc-unbundled", "--vrchat", "localhost",

@@ -3,7 +3,7 @@
 wire.py is checked against bytes made by dam_live's own encoders
 (dam_live.wire.vmc, dam_live.wire.frames, dam_live.wire.osc) and the
 protocols.md test vectors; transport.py against real dam_live senders on
-loopback (dam_live.live.udp.VmcSender, dam_live.live.websocket.FrameServer).
+loopback (dam_live.wire.vmc frames through dam_live.live.udp.UdpSender, dam_live.live.websocket.FrameServer).
 The bpy part (addon.py) is not run here: there is no Blender on this machine.
 """
 
@@ -115,7 +115,7 @@ def stand_in_bpy() -> types.ModuleType:
 
 @pytest.mark.network
 def test_addon_drives_shape_keys_from_vmc_with_a_stand_in_bpy(bpy):
-    from dam_live.live.udp import VmcSender
+    from dam_live.live.udp import UdpSender
 
     dam_live_blender.register()
     addon = importlib.import_module("dam_live_blender.addon")
@@ -131,11 +131,12 @@ def test_addon_drives_shape_keys_from_vmc_with_a_stand_in_bpy(bpy):
     assert addon.DAMLIVE_OT_start().execute(bpy.context) == {"FINISHED"}
     assert bpy.timers == [addon._tick] and settings.status == "listening"
     port = addon._state["receiver"].port
-    sender = VmcSender(("JawOpen", "MouthSmileLeft", "MouthClose", "Unknown"), host="127.0.0.1", port=port)
+    encoder = vmc.VmcBlendEncoder(("JawOpen", "MouthSmileLeft", "MouthClose", "Unknown"))
+    sender = UdpSender(host="127.0.0.1", port=port, name="vmc")
     try:
         deadline = time.monotonic() + WAIT
         while blocks["jawOpen"].value == 0.0 and time.monotonic() < deadline:
-            sender.send([0.5, 1.0, 0.25, 1.0])
+            sender.send_frame(encoder.encode([0.5, 1.0, 0.25, 1.0]))
             time.sleep(0.02)
             assert addon._tick() == addon.POLL_INTERVAL
     finally:
@@ -410,17 +411,18 @@ def test_frame_decoder_limits():
 
 @pytest.mark.network
 def test_vmc_receiver_gets_frames_from_dam_live_vmc_sender():
-    from dam_live.live.udp import VmcSender
+    from dam_live.live.udp import UdpSender
 
     receiver = transport.VmcReceiver(host="127.0.0.1", port=0)
     receiver.open()
-    sender = VmcSender(ARKIT_NAMES, host="127.0.0.1", port=receiver.port)
+    encoder = vmc.VmcBlendEncoder(ARKIT_NAMES)
+    sender = UdpSender(host="127.0.0.1", port=receiver.port, name="vmc")
     try:
         values = np.linspace(0, 1, len(ARKIT_NAMES))
         frame = None
         deadline = time.monotonic() + WAIT
         while frame is None and time.monotonic() < deadline:
-            sender.send(values)
+            sender.send_frame(encoder.encode(values))
             time.sleep(0.02)
             frame = receiver.poll()
         assert frame == dict(zip(ARKIT_NAMES, f32(values)))

@@ -5,7 +5,7 @@
 - The Unity C# parser (clients/unity/DamLiveOsc.cs, plain C#) is compiled
   with Mono's mcs and fed datagrams made by dam_live.wire.vmc; the
   MonoBehaviour (DamLiveVmcReceiver.cs) is compiled against a minimal stub of
-  the few UnityEngine types it uses and driven by dam_live's VmcSender on
+  the few UnityEngine types it uses and driven by dam_live's VMC encoder and UdpSender on
   loopback. Skipped when mcs / mono are missing (apt-get install mono-mcs).
 - The GDScript is not parsed or run: there is no Godot 4 here.
 """
@@ -283,7 +283,7 @@ def test_csharp_name_key_matches_dam_live_normalisation(parser_exe):
 @needs_mono
 @pytest.mark.network
 def test_unity_receiver_drives_blend_shapes_from_dam_live_vmc_sender(tmp_path):
-    from dam_live.live.udp import VmcSender
+    from dam_live.live.udp import UdpSender
 
     exe = compile_cs(
         tmp_path, "receiver", {"Harness.cs": RECEIVER_HARNESS, "UnityStub.cs": UNITY_STUB},
@@ -296,10 +296,11 @@ def test_unity_receiver_drives_blend_shapes_from_dam_live_vmc_sender(tmp_path):
     try:
         assert process.stdout.readline().strip() == "ready"
         names = ("JawOpen", "MouthSmileLeft", "MouthClose", "NotOnTheMesh")
-        sender = VmcSender(names, host="127.0.0.1", port=port)
+        encoder = vmc.VmcBlendEncoder(names)
+        sender = UdpSender(host="127.0.0.1", port=port, name="vmc")
         deadline = time.monotonic() + WAIT
         while process.poll() is None and time.monotonic() < deadline:
-            sender.send([0.5, 0.25, 1.0, 0.75])
+            sender.send_frame(encoder.encode([0.5, 0.25, 1.0, 0.75]))
             time.sleep(0.02)
         sender.close()
         out, _ = process.communicate(timeout=WAIT)

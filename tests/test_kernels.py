@@ -1,11 +1,15 @@
 """The numba kernels against the plain NumPy reference, to 1e-9."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
 from dam_live import kernels
+from dam_live.errors import EventError, ModelError
 from dam_live.reference import evaluate_reference
-from dam_live.synth import evaluate_instances, model_kernel_args
+from dam_live.synth import evaluate_instances
 from dam_live.timeline import Instances, instances_from_events
 from factories import random_events, random_model
 
@@ -55,7 +59,6 @@ def test_block_kernel_fades_like_reference(rng):
 def test_many_streams_kernel_equals_reference(rng, case):
     model = random_model(rng, n_channels=7, **case)
     n_streams, capacity = 9, 48
-    a = model_kernel_args(model)
     arrays = {k: np.zeros((n_streams, capacity)) for k in ("mu", "dur", "dspan", "fade")}
     cls = np.zeros((n_streams, capacity), np.int32)
     counts = np.zeros(n_streams, np.int32)
@@ -72,9 +75,7 @@ def test_many_streams_kernel_equals_reference(rng, case):
         expected[s] = evaluate_reference(model, sub, times[s : s + 1])[0]
     out = np.empty_like(expected)
     kernels.evaluate_streams(
-        times, counts, cls, arrays["mu"], arrays["dur"], arrays["dspan"], arrays["fade"], 0.1,
-        a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"], a["epsilon"], a["reach"], a["normalised"],
-        a["shared_span"], a["hold_ends"], a["laplace"], a["rest"], out,
+        model.kernel_args(), times, counts, cls, arrays["mu"], arrays["dur"], arrays["dspan"], arrays["fade"], 0.1, out
     )
     np.testing.assert_allclose(out, expected, atol=1e-9)
 
@@ -100,3 +101,72 @@ def test_truncation_is_exact(rng):
 
 def test_warm_up_runs():
     kernels.warm_up()
+
+
+def _block_inputs(rng):
+    model = random_model(rng, n_channels=3)
+    inst = instances_from_events(model, random_events(rng, 10))
+    times = np.linspace(0, 1, 7)
+    return model, times, inst, np.empty((times.size, model.n_channels))
+
+
+def test_block_wrapper_takes_kernel_args_and_fills_out(rng):
+    model, times, inst, out = _block_inputs(rng)
+    kernels.evaluate_block(model.kernel_args(), times, *inst, 0.0, out)
+    np.testing.assert_allclose(out, evaluate_reference(model, inst, times), atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda a: a.update(mu=a["mu"][:-1]), "differ in shape"),
+        (lambda a: a.update(cls=a["cls"].astype(np.int64)), "cls: expected a 1-D int32"),
+        (lambda a: a.update(dur=a["dur"].tolist()), "dur: expected a numpy array"),
+        (lambda a: a.update(fade=np.repeat(a["fade"], 2)[::2]), "fade: expected a C-contiguous"),
+        (lambda a: a.update(out=a["out"][:, :2]), "out"),
+        (lambda a: a.update(out=np.empty((a["out"].shape[0] + 1, a["out"].shape[1]))), "frame/stream counts"),
+        (lambda a: a.update(times=a["times"].astype(np.float32)), "times: expected a 1-D float64"),
+    ],
+)
+def test_block_wrapper_names_the_bad_argument(rng, change, message):
+    model, times, inst, out = _block_inputs(rng)
+    a = dict(times=times, **inst._asdict(), out=out)
+    change(a)
+    with pytest.raises(EventError, match=message):
+        kernels.evaluate_block(model.kernel_args(), a["times"], a["cls"], a["mu"], a["dur"], a["dspan"],
+                               a["fade"], 0.0, a["out"])
+
+
+def test_wrappers_reject_anything_but_kernel_args(rng):
+    model, times, inst, out = _block_inputs(rng)
+    with pytest.raises(ModelError, match="KernelArgs"):
+        kernels.evaluate_block(tuple(model.kernel_args()), times, *inst, 0.0, out)
+    frozen = model.kernel_args()._replace(coef=model.coefficients)  # the model's read-only array
+    with pytest.raises(ModelError, match="KernelArgs.coef: the kernels take writable arrays"):
+        kernels.evaluate_block(frozen, times, *inst, 0.0, out)
+
+
+def test_streams_wrapper_checks_shapes(rng):
+    model = random_model(rng, n_channels=2)
+    rows = np.zeros((3, 8))
+    with pytest.raises(EventError, match="frame/stream counts"):
+        kernels.evaluate_streams(model.kernel_args(), np.zeros(4), np.zeros(3, np.int32), np.zeros((3, 8), np.int32),
+                                 rows, rows, rows, rows, 0.1, np.empty((3, 2)))
+    with pytest.raises(EventError, match="counts: expected a 1-D int32"):
+        kernels.evaluate_streams(model.kernel_args(), np.zeros(3), np.zeros(3), np.zeros((3, 8), np.int32),
+                                 rows, rows, rows, rows, 0.1, np.empty((3, 2)))
+
+
+def test_kernel_args_are_made_once_per_model(rng):
+    model = random_model(rng, per_channel=True)
+    args = model.kernel_args()
+    assert model.kernel_args() is args
+    assert args.coef.flags.c_contiguous and args.coef.flags.writeable and not args.shared_span
+    assert model.replace(sigma=model.sigma[:, 0]).kernel_args().shared_span
+
+
+def test_importing_the_streaming_kernels_leaves_training_alone():
+    code = "import sys, dam_live.kernels; print(sorted(m for m in sys.modules if 'training' in m))"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"

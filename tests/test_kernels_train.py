@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dam_live import kernels
+from dam_live.errors import TrainingError
+from dam_live.kernels import training
 from dam_live.model import DamModel, default_fallbacks
 from dam_live.phonemes import PHONEMES
 from dam_live.reference import evaluate_reference
@@ -90,7 +91,7 @@ def test_dam_gram_matches_dense_design(rng, normalised, per_channel):
         before[:] = before[:, :1]
         after[:] = after[:, :1]
     y = rng.normal(0, 0.3, (p["times"].size, C))
-    gram, rhs = kernels.train_dam_gram(
+    gram, rhs = training.train_dam_gram(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
         before, after, order=M, truncation=3.0, epsilon=1e-4, normalised=normalised, targets=y,
         channel_shared=not per_channel,
@@ -110,7 +111,7 @@ def test_dam_loss_prediction_matches_reference_evaluator(rng, normalised):
     rest = rng.uniform(0, 0.2, C)
     before, after = rng.uniform(0.3, 1.2, (K, C)), rng.uniform(0.3, 1.2, (K, C))
     y = rng.normal(0, 0.3, (p["times"].size, C))
-    loss, pred, *_ = kernels.train_dam_loss(
+    loss, pred, *_ = training.train_dam_loss(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
         coef, before, after, rest, truncation=3.0, epsilon=1e-4, normalised=normalised, targets=y,
     )
@@ -130,7 +131,7 @@ def test_dam_loss_gradient_matches_finite_differences(rng, normalised):
 
     def loss(b, a, shift):
         # truncation 30: the support edge (not differentiated) never moves in range
-        return kernels.train_dam_loss(
+        return training.train_dam_loss(
             p["times"], p["frame_offsets"], p["cls"], p["mu"] - shift, p["dur"], p["dspan"],
             p["instance_offsets"], coef, b, a, rest, truncation=30.0, epsilon=1e-4,
             normalised=normalised, targets=y,
@@ -155,7 +156,7 @@ def test_weighted_gram_matches_dense_design(rng):
     before, after = rng.uniform(0.3, 1.2, (K, C)), rng.uniform(0.3, 1.2, (K, C))
     weight = np.exp(rng.normal(0, 1, (K, C)))
     y = rng.normal(0, 0.3, (p["times"].size, C))
-    gram, rhs = kernels.train_dam_gram(
+    gram, rhs = training.train_dam_gram(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
         before, after, order=M, truncation=3.0, epsilon=1e-4, normalised=True, targets=y,
         channel_shared=False, weight=weight,
@@ -176,7 +177,7 @@ def test_weighted_loss_matches_reference_and_finite_differences(rng):
     y = rng.normal(0, 0.3, (p["times"].size, C))
 
     def loss(w, truncation=30.0):
-        return kernels.train_dam_loss(
+        return training.train_dam_loss(
             p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"],
             p["instance_offsets"], coef, before, after, rest, truncation=truncation, epsilon=1e-4,
             normalised=True, targets=y, weight=w, want_weight=True,
@@ -194,7 +195,7 @@ def test_weighted_loss_matches_reference_and_finite_differences(rng):
         assert grad_weight[k, c] == pytest.approx(numeric, rel=1e-5, abs=1e-7)
     assert np.abs(grad_weight).max() > 1e-3  # the check is not vacuous
     # Without want_weight the old five results come back, with ones as weights.
-    plain = kernels.train_dam_loss(
+    plain = training.train_dam_loss(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
         coef, before, after, rest, truncation=3.0, epsilon=1e-4, normalised=True, targets=y,
     )
@@ -210,7 +211,7 @@ def test_held_ends_gram_loss_and_lead_gradient(rng):
     y = rng.normal(0, 0.3, (p["times"].size, C))
 
     def loss(shift, truncation=30.0):
-        return kernels.train_dam_loss(
+        return training.train_dam_loss(
             p["times"], p["frame_offsets"], p["cls"], p["mu"] - shift, p["dur"], p["dspan"],
             p["instance_offsets"], coef, before, after, rest, truncation=truncation, epsilon=1e-4,
             normalised=True, targets=y, hold_ends=True,
@@ -219,7 +220,7 @@ def test_held_ends_gram_loss_and_lead_gradient(rng):
     _, pred, *_ = loss(0.0, truncation=3.0)
     model = _model(coef, rest, before, after, normalised=True, truncation=3.0).replace(hold_ends=True)
     _assert_matches_reference(pred, model, p)
-    unclamped = kernels.train_dam_loss(
+    unclamped = training.train_dam_loss(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
         coef, before, after, rest, truncation=3.0, epsilon=1e-4, normalised=True, targets=y,
     )[1]
@@ -229,7 +230,7 @@ def test_held_ends_gram_loss_and_lead_gradient(rng):
     numeric = (loss(lead + h)[0] - loss(lead - h)[0]) / (2 * h)
     assert grad_lead == pytest.approx(numeric, rel=1e-5, abs=1e-6)
     # The design matrix holds the clamped powers of u.
-    gram, _ = kernels.train_dam_gram(
+    gram, _ = training.train_dam_gram(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
         before, after, order=M, truncation=3.0, epsilon=1e-4, normalised=True, targets=y,
         channel_shared=False, hold_ends=True,
@@ -249,7 +250,7 @@ def test_exponential_dominance_gram_loss_and_gradients(rng):
     y = rng.normal(0, 0.3, (p["times"].size, C))
 
     def loss(b, a, shift, truncation=60.0):
-        return kernels.train_dam_loss(
+        return training.train_dam_loss(
             p["times"], p["frame_offsets"], p["cls"], p["mu"] - shift, p["dur"], p["dspan"],
             p["instance_offsets"], coef, b, a, rest, truncation=truncation, epsilon=1e-4,
             normalised=True, targets=y, weight=weight, laplace=True,
@@ -272,7 +273,7 @@ def test_exponential_dominance_gram_loss_and_gradients(rng):
     numeric_lead = (loss(before, after, lead + h)[0] - loss(before, after, lead - h)[0]) / (2 * h)
     assert grad_lead == pytest.approx(numeric_lead, rel=1e-5, abs=1e-6)
     # The design matrix reproduces the prediction: a^T G a = |Phi a|^2 per channel.
-    gram, _ = kernels.train_dam_gram(
+    gram, _ = training.train_dam_gram(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
         before, after, order=M, truncation=8.0, epsilon=1e-4, normalised=True, targets=y,
         channel_shared=False, weight=weight, laplace=True,
@@ -305,7 +306,7 @@ def test_cohen_massaro_loss_matches_reference_and_finite_differences(rng, power)
     y = rng.normal(0, 0.3, (p["times"].size, C))
 
     def run(a, tb, tf, off):
-        return kernels.train_cm_loss(
+        return training.train_cm_loss(
             p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"], a, tb, tf, off,
             target, power=power, targets=y,
         )
@@ -335,7 +336,7 @@ def test_cohen_massaro_projected_solves_targets_and_keeps_gradients(rng):
     offset = rng.uniform(-0.03, 0.03, (K, C))
     y = rng.normal(0, 0.3, (p["times"].size, C))
     ridge = 1e-3
-    loss, pred, target, *grads = kernels.train_cm_projected(
+    loss, pred, target, *grads = training.train_cm_projected(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"], alpha, theta_back,
         theta_fwd, offset, power=1.0, ridge=ridge, targets=y,
     )
@@ -346,12 +347,12 @@ def test_cohen_massaro_projected_solves_targets_and_keeps_gradients(rng):
             unit[k] = 1.0
             phi[:, k] = _cm_reference(p, alpha, theta_back, theta_fwd, offset, unit, 1.0)[:, c]
         expected = np.linalg.solve(phi.T @ phi + ridge * np.eye(K), phi.T @ y[:, c])
-        # weights below kernels._CM_WEIGHT_CUT (1e-7) are left out of the normal equations
+        # weights below dam_live.kernels._training._CM_WEIGHT_CUT (1e-7) are left out of the normal equations
         np.testing.assert_allclose(target[:, c], expected, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(pred, _cm_reference(p, alpha, theta_back, theta_fwd, offset, target, 1.0), atol=1e-12)
     assert loss == pytest.approx(float(np.sum((pred - y) ** 2) + ridge * np.sum(target**2)), rel=1e-10)
     # Envelope theorem: the gradients are those of the plain loss at the solved targets.
-    _, _, *plain = kernels.train_cm_loss(
+    _, _, *plain = training.train_cm_loss(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"], alpha, theta_back,
         theta_fwd, offset, target, power=1.0, targets=y,
     )
@@ -371,7 +372,7 @@ def test_mmm_trajectory_matches_dense_solve_and_gradients(rng, order):
     y = rng.normal(0, 0.3, (T, C))
 
     def run(m, s):
-        return kernels.train_mmm_loss(
+        return training.train_mmm_loss(
             p["frame_offsets"], labels, weights, m, s, smoothing=smoothing, order=order, targets=y,
         )
 
@@ -398,18 +399,35 @@ def test_cholesky_solve_matches_numpy_and_rejects_indefinite(rng):
     a = rng.normal(size=(7, 7))
     a = a @ a.T + 0.1 * np.eye(7)
     b = rng.normal(size=(7, 3))
-    np.testing.assert_allclose(kernels.cholesky_solve(a, b), np.linalg.solve(a, b), rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(kernels.cholesky_solve(a, b[:, 0]), np.linalg.solve(a, b[:, 0]), rtol=1e-10)
-    with pytest.raises(ValueError, match="positive definite"):
-        kernels.cholesky_solve(-np.eye(3), np.ones(3))
+    np.testing.assert_allclose(training.cholesky_solve(a, b), np.linalg.solve(a, b), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(training.cholesky_solve(a, b[:, 0]), np.linalg.solve(a, b[:, 0]), rtol=1e-10)
+    with pytest.raises(TrainingError, match="positive definite"):
+        training.cholesky_solve(-np.eye(3), np.ones(3))
+
+
+def test_cohen_massaro_targets_without_ridge_and_an_unseen_class_raise_training_error(rng):
+    p = _packed(rng)
+    p["cls"][:] = np.minimum(p["cls"], K - 2)  # class K - 1 never occurs: its row of the system is empty
+    with pytest.raises(TrainingError, match="positive definite"):
+        training.train_cm_projected(
+            p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"], np.ones((K, C)),
+            np.full((K, C), 10.0), np.full((K, C), 10.0), np.zeros((K, C)), power=1.0, ridge=0.0,
+            targets=np.zeros((p["times"].size, C)),
+        )
+
+
+def test_mmm_order_is_checked():
+    with pytest.raises(TrainingError, match="order"):
+        training.train_mmm_loss(np.array([0, 2]), np.zeros(2, np.int32), np.ones(2), np.zeros((1, 1)),
+                                np.ones((1, 1)), smoothing=1.0, order=3, targets=np.zeros((2, 1)))
 
 
 def test_packing_offsets_are_checked(rng):
     p = _packed(rng)
     bad = p["frame_offsets"].copy()
     bad[-1] += 1
-    with pytest.raises(ValueError, match="frame_offsets"):
-        kernels.train_dam_gram(
+    with pytest.raises(TrainingError, match="frame_offsets"):
+        training.train_dam_gram(
             p["times"], bad, p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
             np.ones((K, C)), np.ones((K, C)), order=M, truncation=3.0, epsilon=1e-4, normalised=False,
             targets=np.zeros((p["times"].size, C)), channel_shared=True,
@@ -430,21 +448,21 @@ def test_parallel_kernels_agree_with_the_serial_path(rng, monkeypatch):
 
     def run_all():
         packed = (p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"])
-        gram = kernels.train_dam_gram(*packed, before, after, order=M, truncation=3.0, epsilon=1e-4,
+        gram = training.train_dam_gram(*packed, before, after, order=M, truncation=3.0, epsilon=1e-4,
                                       normalised=True, targets=y, channel_shared=False)
-        loss = kernels.train_dam_loss(*packed, coef, before, after, rest, truncation=3.0, epsilon=1e-4,
+        loss = training.train_dam_loss(*packed, coef, before, after, rest, truncation=3.0, epsilon=1e-4,
                                       normalised=False, targets=y)
-        cm = kernels.train_cm_loss(p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"],
+        cm = training.train_cm_loss(p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"],
                                    alpha, theta, theta, offset, rest[None].repeat(K, 0), power=1.0, targets=y)
-        projected = kernels.train_cm_projected(p["times"], p["frame_offsets"], p["cls"], p["mu"],
+        projected = training.train_cm_projected(p["times"], p["frame_offsets"], p["cls"], p["mu"],
                                                p["instance_offsets"], alpha, theta, theta, offset, power=1.0,
                                                ridge=1e-3, targets=y)
-        mmm = kernels.train_mmm_loss(p["frame_offsets"], labels, np.ones(T), alpha, theta, smoothing=2.0,
+        mmm = training.train_mmm_loss(p["frame_offsets"], labels, np.ones(T), alpha, theta, smoothing=2.0,
                                      order=2, targets=y)
         return [gram, loss, cm, projected, mmm]
 
     serial = run_all()
-    monkeypatch.setattr(kernels, "_PARALLEL_MIN_WORK", 0)
+    monkeypatch.setattr(training, "_PARALLEL_MIN_WORK", 0)
     parallel = run_all()
     for a, b in zip(serial, parallel):
         for x, z in zip(a, b):
@@ -459,12 +477,12 @@ def test_cohen_massaro_projected_with_uneven_frame_times(rng):
     theta_back, theta_fwd = rng.uniform(5, 30, (K, C)), rng.uniform(5, 30, (K, C))
     offset = rng.uniform(-0.03, 0.03, (K, C))
     y = rng.normal(0, 0.3, (p["times"].size, C))
-    loss, pred, target, *grads = kernels.train_cm_projected(
+    loss, pred, target, *grads = training.train_cm_projected(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"], alpha, theta_back,
         theta_fwd, offset, power=1.0, ridge=1e-3, targets=y,
     )
     np.testing.assert_allclose(pred, _cm_reference(p, alpha, theta_back, theta_fwd, offset, target, 1.0), atol=1e-12)
-    _, _, *plain = kernels.train_cm_loss(
+    _, _, *plain = training.train_cm_loss(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["instance_offsets"], alpha, theta_back,
         theta_fwd, offset, target, power=1.0, targets=y,
     )

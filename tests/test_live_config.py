@@ -1,4 +1,5 @@
-"""The serve config format and HOST:PORT parsing."""
+"""The serve config format, the command line's flags merged into it, and HOST:PORT parsing
+(building a server from a config: test_live_server.py)."""
 
 from __future__ import annotations
 
@@ -8,14 +9,13 @@ import pytest
 
 from dam_live.errors import ConfigError
 from dam_live.live.config import (
-    build_stream_specs,
     config_from_dict,
+    config_from_flags,
     is_loopback,
     load_config,
     outputs_from_flags,
     parse_host_port,
 )
-from dam_live.live.runner import LiveLinkOutput, VmcOutput, VRChatOutput, WebSocketOutput
 
 
 @pytest.mark.parametrize(
@@ -69,14 +69,12 @@ def test_config_file_with_relative_paths(tmp_path):
         30.0, 0.2, ("127.0.0.1", 0), "t", ("127.0.0.1", 9100))
     assert config.limits == {"max_clients": 3, "events_per_second": 50.0}
     assert config.streams[0].retarget == str(mapping.resolve())
-    ws = WebSocketOutput()
-    specs = build_stream_specs(config, ws_output=ws)
-    assert specs[0].model is specs[1].model  # both "default": one bank
-    assert [type(o) for o in specs[0].outputs] == [VmcOutput, WebSocketOutput]
-    assert specs[0].outputs[0].bundled is False and specs[0].outputs[1] is ws
-    assert [type(o) for o in specs[1].outputs] == [VRChatOutput, LiveLinkOutput]
-    assert specs[1].outputs[0].prefix == "" and specs[1].outputs[1].subject == "bee"
-    assert specs[1].offset == -0.02
+    first, second = config.streams
+    assert [o.type for o in first.outputs] == ["vmc", "ws"] and first.outputs[0].options == {"bundled": False}
+    assert (first.outputs[0].host, first.outputs[0].port) == ("127.0.0.1", 39540)
+    assert [o.type for o in second.outputs] == ["vrchat", "livelink"]
+    assert second.outputs[0].options == {"prefix": ""} and second.outputs[1].options == {"subject": "bee"}
+    assert second.offset == -0.02
 
 
 @pytest.mark.parametrize(
@@ -115,14 +113,6 @@ def test_unreadable_and_invalid_files(tmp_path):
         load_config(bad)
 
 
-def test_missing_model_file_is_a_model_error(tmp_path):
-    from dam_live.errors import ModelError
-
-    config = config_from_dict({"streams": [{"model": "nope.json"}]}, base=tmp_path)
-    with pytest.raises(ModelError):
-        build_stream_specs(config)
-
-
 def test_outputs_from_flags():
     outputs = outputs_from_flags(vmc=":39540", vrchat="127.0.0.1", livelink="localhost:11111", vmc_bundled=False)
     assert [(o.type, o.host, o.port) for o in outputs] == [
@@ -131,3 +121,56 @@ def test_outputs_from_flags():
     assert outputs_from_flags() == []
     with pytest.raises(ConfigError):
         outputs_from_flags(vmc="127.0.0.1:0")
+
+
+def test_flags_without_a_file_make_one_stream_with_a_websocket():
+    config = config_from_flags(stream="avatar", retarget="vrm0", gain=1.5, vmc="127.0.0.1:39540", vmc_bundled=False,
+                               limits={"events_per_second": 50, "max_clients": None})
+    (stream,) = config.streams
+    assert (stream.name, stream.model, stream.retarget, stream.gain) == ("avatar", "default", "vrm0", 1.5)
+    assert [(o.type, o.port, o.options) for o in stream.outputs] == [("vmc", 39540, {"bundled": False}), ("ws", 0, {})]
+    assert config.ws == ("127.0.0.1", 8765)  # no input named: the default WebSocket
+    assert config.limits == {"events_per_second": 50}
+    plain = config_from_flags()
+    assert plain.streams[0].name == "main" and plain.streams[0].retarget == "arkit" and plain.fps is None
+
+
+def test_flags_name_the_inputs():
+    assert config_from_flags(stdin=True).ws is None  # stdin is an input: no WebSocket implied
+    osc = config_from_flags(osc_in=":9200")
+    assert osc.ws is None and osc.osc_in == ("127.0.0.1", 9200) and osc.streams[0].outputs == []
+    ws = config_from_flags(ws="0.0.0.0:0", token="s3cret", fps=30, lookahead=0.05)
+    assert (ws.ws, ws.token, ws.fps, ws.lookahead) == (("0.0.0.0", 0), "s3cret", 30, 0.05)
+    say = config_from_flags(stream="say", livelink="127.0.0.1:11112", default_ws=False)
+    assert say.ws is None and [o.type for o in say.streams[0].outputs] == ["livelink"]
+
+
+def test_flags_over_a_config_file(tmp_path):
+    path = tmp_path / "serve.json"
+    path.write_text(json.dumps({"token": "file", "limits": {"max_clients": 3}, "streams": [
+        {"name": "a", "outputs": ["ws"]}, {"name": "b", "retarget": "vrm1"}], "ws": ":0"}))
+    config = config_from_flags(config=path, model="other.json", vrchat=":9001", vrchat_prefix="",
+                               limits={"max_message_bytes": 1024})
+    a, b = config.streams
+    assert (a.model, a.retarget, b.retarget) == ("other.json", "arkit", "vrm1")
+    assert [o.type for o in a.outputs] == ["ws", "vrchat"] and a.outputs[1].options == {"prefix": ""}
+    assert config.token == "file" and config.limits == {"max_clients": 3, "max_message_bytes": 1024}
+    assert config_from_flags(config=path, token="flag").token == "flag"
+    # With a file, its streams say where the WebSocket frames go: none is added.
+    path.write_text(json.dumps({"ws": ":0", "streams": [{"name": "a"}]}))
+    assert config_from_flags(config=path).streams[0].outputs == []
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"limits": {"events_per_second": -1}}, "--events-per-second must be positive"),
+        ({"limits": {"max_clients": 0}}, "--max-clients must be positive"),
+        ({"ws": "nowhere:port"}, "--ws"),
+        ({"osc_in": "[::1"}, "--osc-in"),
+        ({"vmc": "127.0.0.1:0"}, "--vmc"),
+    ],
+)
+def test_bad_flags_name_the_flag(kwargs, message):
+    with pytest.raises(ConfigError, match=message):
+        config_from_flags(**kwargs)

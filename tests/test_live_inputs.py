@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import io
 import json
+import socket
 
 import pytest
 
@@ -63,8 +64,6 @@ def test_stdin_without_replies():
 
 @pytest.mark.network
 def test_osc_source_decodes_messages_and_bundles():
-    import socket
-
     async def scenario():
         handler = Recorder()
         source = OscInSource(port=0)

@@ -1,4 +1,5 @@
-"""UDP transports against real receivers on loopback.
+"""The UDP transport against real receivers on loopback, carrying what the
+outputs encode (VMC, VRChat, Live Link).
 
 Receivers: python-osc's servers (VMC, VRChat), liblo's oscdump (VMC bundle),
 a plain socket (Live Link). Everything binds ephemeral ports on 127.0.0.1
@@ -21,10 +22,12 @@ from pythonosc.dispatcher import Dispatcher
 from pythonosc.osc_server import BlockingOSCUDPServer, ThreadingOSCUDPServer
 
 from dam_live.errors import ConfigError
-from dam_live.live.udp import LiveLinkSender, UdpSender, VmcSender, VRChatSender
+from dam_live.live.clock import ManualClock
+from dam_live.live.outputs import LiveLinkOutput, VmcOutput, VRChatOutput
+from dam_live.live.udp import UdpSender
 from dam_live.retarget import ARKIT_NAMES, Retargeter
 from dam_live.wire.livelink import decode_livelink
-from dam_live.wire.vmc import encode_blend_frame
+from dam_live.wire.vmc import VmcBlendEncoder, encode_blend_frame
 
 WAIT = 5.0  # seconds any single wait may take before the test fails
 
@@ -35,12 +38,10 @@ def free_udp_port() -> int:
         return probe.getsockname()[1]
 
 
-class ManualClock:
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def __call__(self) -> float:
-        return self.now
+def encoded(output, names, values, t: float = 0.0) -> list[bytes]:
+    """The datagrams *output* makes of one frame of *values* (a stream bound to *names*)."""
+    output.bind("s", names)
+    return output.send("s", t, 0, np.asarray(values, dtype=np.float64)).datagrams
 
 
 def recording_dispatcher():
@@ -72,9 +73,9 @@ def test_vmc_arkit_frame_reaches_python_osc(rng, bundled):
         channels = ["JawOpen", "MouthFunnel", "MouthSmileLeft"]
         retargeter = Retargeter(channels, "arkit")
         values = retargeter.apply(rng.random(3))
-        with VmcSender(retargeter.targets, port=port, bundled=bundled) as sender:
-            assert sender.send(values)
-            assert sender.stats()["sent"] == sender.encoder.datagram_count
+        with UdpSender(port=port, name="vmc") as sender:
+            assert sender.send_frame(encoded(VmcOutput(port=port, bundled=bundled), retargeter.targets, values))
+            assert sender.stats()["sent"] == VmcBlendEncoder(retargeter.targets, bundled=bundled).datagram_count
         pump(server, received, lambda r: any(a == "/VMC/Ext/Blend/Apply" for a, _ in r))
     finally:
         server.server_close()
@@ -94,8 +95,8 @@ def test_vmc_vrm_frame_reaches_threading_server():
     try:
         retargeter = Retargeter(["JawOpen", "MouthPucker"], "vrm0")
         values = retargeter.apply(np.array([0.8, 0.0]))
-        with VmcSender(retargeter.targets, port=server.server_address[1]) as sender:
-            sender.send(values)
+        with UdpSender(port=server.server_address[1]) as sender:
+            sender.send_frame(encoded(VmcOutput(), retargeter.targets, values))
         end = time.monotonic() + WAIT
         while len(received) < 6 and time.monotonic() < end:
             time.sleep(0.01)
@@ -135,8 +136,8 @@ def test_vmc_bundle_reaches_liblo_oscdump():
             while not lines.empty():
                 lines.get_nowait()
         names = ["A", "I", "JawOpen"]
-        with VmcSender(names, port=port) as sender:
-            sender.send([0.5, 0.25, 1.0])
+        with UdpSender(port=port) as sender:
+            sender.send_frame(encoded(VmcOutput(), names, [0.5, 0.25, 1.0]))
         got: list[str] = []
         end = time.monotonic() + WAIT
         while not any("/VMC/Ext/Blend/Apply" in g for g in got) and time.monotonic() < end:
@@ -170,8 +171,8 @@ def test_vrchat_parameters_reach_python_osc(prefix):
     try:
         retargeter = Retargeter(["JawOpen", "MouthFunnel", "MouthClose"], "vrchat")
         values = retargeter.apply(np.array([0.5, 0.25, 0.125]))
-        with VRChatSender(retargeter.targets, port=server.server_address[1], prefix=prefix) as sender:
-            sender.send(values)
+        with UdpSender(port=server.server_address[1]) as sender:
+            sender.send_frame(encoded(VRChatOutput(prefix=prefix), retargeter.targets, values))
         pump(server, received, lambda r: len(r) == len(retargeter.targets))
     finally:
         server.server_close()
@@ -192,8 +193,8 @@ def test_livelink_packet_reaches_plain_socket(rng):
         receiver.bind(("127.0.0.1", 0))
         receiver.settimeout(WAIT)
         values = Retargeter(ARKIT_NAMES, "arkit").apply(rng.random(52))
-        with LiveLinkSender(port=receiver.getsockname()[1], subject="Face", fps=60) as sender:
-            assert sender.send(values, t=10.5)
+        with UdpSender(port=receiver.getsockname()[1]) as sender:
+            assert sender.send_frame(encoded(LiveLinkOutput(subject="Face", fps=60), ARKIT_NAMES, values, t=10.5))
         packet, _ = receiver.recvfrom(2048)
     frame = decode_livelink(packet)
     assert (frame.subject, frame.device_id, frame.frame_number) == ("Face", "dam_live", 630)
@@ -219,13 +220,14 @@ def test_livelink_packet_reaches_plain_socket(rng):
 @pytest.mark.timeout(30)
 def test_connection_refused_is_counted_not_raised():
     port = free_udp_port()  # nobody listens there now
-    with VmcSender(["A"], port=port) as sender:
+    datagrams = encoded(VmcOutput(), ["A"], [0.5])
+    with UdpSender(port=port) as sender:
         end = time.monotonic() + WAIT
-        while sender.udp.errors == 0 and time.monotonic() < end:
-            sender.send([0.5])
+        while sender.errors == 0 and time.monotonic() < end:
+            sender.send_frame(datagrams)
             time.sleep(0.01)
-        assert sender.udp.error_counts["ECONNREFUSED"] >= 1
-        assert sender.stats()["errors"] == sender.udp.errors
+        assert sender.error_counts["ECONNREFUSED"] >= 1
+        assert sender.stats()["errors"] == sender.errors
 
 
 @pytest.mark.network
@@ -249,17 +251,17 @@ def sink():
 
 @pytest.mark.network
 def test_rate_limit_skips_frames_with_a_manual_clock(sink):
-    clock = ManualClock()
+    clock = ManualClock(100.0)
     sender = UdpSender(port=sink, rate=30, clock=clock)
     due = []
     for _ in range(60):  # one second of 60 fps frames
         before = sender.frames
         sender.send_frame([b"abcd"])
         due.append(sender.frames - before)
-        clock.now += 1 / 60
+        clock.advance(1 / 60)
     assert due == [1, 0] * 30
     assert sender.skipped == 30 and sender.sent == 30 and sender.errors == 0
-    clock.now += 10.0  # after a pause the limiter restarts instead of bursting
+    clock.advance(10.0)  # after a pause the limiter restarts instead of bursting
     assert sender.send_frame([b"abcd"])
     assert not sender.send_frame([b"abcd"])
     assert sender.skipped == 31
@@ -268,12 +270,12 @@ def test_rate_limit_skips_frames_with_a_manual_clock(sink):
 
 @pytest.mark.network
 def test_rate_limit_tolerates_jitter(sink):
-    clock = ManualClock()
+    clock = ManualClock(100.0)
     sender = UdpSender(port=sink, rate=30, clock=clock)
     jitter = np.random.default_rng(1).uniform(-0.002, 0.002, 600)
-    start = clock.now
+    start = clock.now()
     for k in range(600):  # ten seconds of jittery 60 fps
-        clock.now = start + k / 60 + jitter[k]
+        clock.set(start + k / 60 + jitter[k])
         sender.send_frame([b"abcd"])
     assert sender.frames == 300
     sender.close()

@@ -12,6 +12,7 @@ from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from dam_live.errors import ConfigError
+from dam_live.live.clock import ManualClock
 from dam_live.live.websocket import FrameServer
 from dam_live.wire.frames import (
     decode_binary_frame,
@@ -249,18 +250,16 @@ def test_max_clients():
 
 
 def test_inbound_rate_limit_with_a_manual_clock():
-    clock = {"now": 0.0}
+    clock = ManualClock(0.0)
 
     async def scenario():
-        async with server(
-            on_message=echo, inbound_rate=5.0, inbound_burst=5, clock=lambda: clock["now"]
-        ) as srv:
+        async with server(on_message=echo, inbound_rate=5.0, inbound_burst=5, clock=clock) as srv:
             async with connect(srv.url) as ws:
                 await welcome(ws)
                 for k in range(20):
                     await ws.send(json.dumps({"k": k}))
                 await until(lambda: srv.stats()["inbound"] == 20)
-                clock["now"] += 1.0  # refills the bucket
+                clock.advance(1.0)  # refills the bucket
                 await ws.send('{"marker": true}')
                 replies = []
                 while True:

@@ -1,4 +1,6 @@
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -121,3 +123,11 @@ def test_arrays_are_read_only(rng):
     model = random_model(rng)
     with pytest.raises(ValueError):
         model.coefficients[0, 0, 0] = 1.0
+
+
+def test_loading_a_model_and_its_kernel_args_imports_no_numba():
+    code = ("import sys; from dam_live.model import load_default_model; "
+            "load_default_model().kernel_args(); print('numba' in sys.modules)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "False"

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import shutil
-import subprocess
 import wave
 from pathlib import Path
 
@@ -13,6 +11,7 @@ import pytest
 from PIL import Image
 
 from dam_live.errors import ConfigError, RenderError
+from dam_live.io.media import probe_media
 from dam_live.preview.writers import (
     GifWriter,
     Mp4Writer,
@@ -38,15 +37,8 @@ def frames(count: int, size=(64, 48)):
 
 
 def ffprobe(path: Path) -> dict:
-    out = subprocess.run(
-        [
-            "ffprobe", "-v", "error", "-count_frames", "-show_entries",
-            "stream=codec_type,width,height,nb_read_frames,r_frame_rate,duration:format=duration",
-            "-of", "json", str(path),
-        ],
-        capture_output=True, text=True, timeout=60, check=True,
-    ).stdout  # fmt: skip
-    return json.loads(out)
+    """ffprobe's streams and format of *path*, with counted frames (``nb_read_frames``)."""
+    return probe_media(path, count_frames=True)
 
 
 def write_wav(path: Path, seconds: float, rate: int = 16000) -> None:

@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from dam_live.live.config import config_from_dict
-from dam_live.live.runner import CollectingOutput, LiveRunner, StreamSpec, WebSocketOutput
+from dam_live.live.outputs import CollectingOutput, WebSocketOutput
+from dam_live.live.runner import LiveRunner, StreamSpec
+from dam_live.live.server import LiveServer
 from dam_live.model import load_default_model
 from dam_live.wire.frames import (
     decode_audio_message,
@@ -107,7 +109,7 @@ def test_frame_examples_match_the_frame_codec():
 
 
 class Server:
-    """Stands in for the FrameServer: records what the WebSocket output publishes."""
+    """Stands in for the FrameServer: records what the driver hands it from the WebSocket output."""
 
     def __init__(self):
         self.published: list = []
@@ -146,15 +148,15 @@ def test_audio_examples_match_the_audio_codec():
 def test_the_runner_sends_the_documented_audio_messages():
     (stop,) = [b for b in REPLIES if b["type"] == "audio_stop"]
     server = Server()
-    ws = WebSocketOutput(server=server)
-    runner = LiveRunner([StreamSpec("main", load_default_model(), outputs=[ws])], t0=0.0)
+    runner = LiveRunner([StreamSpec("main", load_default_model(), outputs=[WebSocketOutput()])], t0=0.0)
+    live = LiveServer(runner, ws=server)
     runner.handle_text('{"type":"utterance","start":1.0}', now=0.5)
-    ws.send_audio("main", np.zeros(4410, dtype=np.int16), t=1.0, rate=22050)
+    live.send_audio("main", np.zeros(4410, dtype=np.int16), t=1.0, rate=22050)
     (audio,) = [json.loads(m) for m in server.messages]
     example = next(b for b in REPLIES if b["type"] == "audio")
     assert set(audio) == set(example) and audio["t"] == 1.0
     runner.handle_text('{"type":"interrupt","stream":"main"}', now=1.2)
-    runner.emit(runner.step(1.25))
+    live.tick(1.25)
     assert json.loads(server.messages[-1]) == stop
 
 
@@ -162,10 +164,9 @@ def test_the_runner_produces_the_documented_frames_message():
     model = load_default_model()
     (multi,) = [b for b in REPLIES if b["type"] == "frames"]
     server = Server()
-    ws = WebSocketOutput(server=server)
+    ws = WebSocketOutput()
     runner = LiveRunner([StreamSpec(f["stream"], model, outputs=[ws]) for f in multi["frames"]], t0=0.0)
-    result = runner.step(1.0)
-    runner.emit(result)
+    LiveServer(runner, ws=server).tick(1.0)
     produced = json.loads(server.published[-1])
     assert set(produced) == set(multi)
     assert [f["stream"] for f in produced["frames"]] == [f["stream"] for f in multi["frames"]]

@@ -3,25 +3,24 @@
 from __future__ import annotations
 
 import logging
-import wave
 from pathlib import Path
 
 import numpy as np
 import pytest
+from factories import write_pcm_wav
 
+from dam_live.cli import main
+from dam_live.errors import AlignError
+from dam_live.io.textgrid import read_textgrid
+from dam_live.io.wav import read_wav
+from dam_live.phonemes import PHONEMES
 from dam_live.sources.align import (
     Aligner,
     _limit_edge_phones,
     align,
     compare_alignments,
     normalise_transcript,
-    pronounce,
-    read_wav,
 )
-from dam_live.cli import main
-from dam_live.errors import AlignError, DataError
-from dam_live.io.textgrid import read_textgrid
-from dam_live.phonemes import PHONEMES
 
 GRID = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid-s1"
 # Utterances with "a" and "z", whose British readings the shipped grids use.
@@ -41,24 +40,6 @@ def aligner():
     return Aligner()
 
 
-def write_wav(path: Path, samples: np.ndarray, rate: int, width: int = 2) -> None:
-    samples = np.atleast_2d(np.asarray(samples, dtype=np.float64).T).T
-    scale = float(1 << (8 * width - 1))
-    ints = np.clip(np.rint(samples * scale), -scale, scale - 1).astype(np.int64)
-    if width == 1:
-        raw = (ints + 128).astype(np.uint8).tobytes()
-    elif width == 3:
-        little = ints.reshape(-1).astype("<i4").view(np.uint8).reshape(-1, 4)[:, :3]
-        raw = little.tobytes()
-    else:
-        raw = ints.astype(f"<i{width}").tobytes()
-    with wave.open(str(path), "wb") as handle:
-        handle.setnchannels(samples.shape[1])
-        handle.setsampwidth(width)
-        handle.setframerate(rate)
-        handle.writeframes(raw)
-
-
 # --- pure parts ---------------------------------------------------------------------
 
 
@@ -68,23 +49,6 @@ def test_normalise_transcript():
     ]  # fmt: skip
     assert normalise_transcript("Don’t \"stop\" (now)") == ["don't", "stop", "now"]
     assert normalise_transcript(" ... ") == []
-
-
-def test_pronounce_sources():
-    assert pronounce("a") == (("EY",), "british")
-    assert pronounce("z") == (("Z", "EH", "D"), "british")
-    assert pronounce("a", british_letters=False) == (("AH",), "cmudict")
-    assert pronounce("z", british_letters=False) == (("Z", "IY"), "cmudict")
-    assert pronounce("soon") == (("S", "UW", "N"), "cmudict")  # stress digits stripped
-    assert pronounce("soon", pronunciations={"soon": "s uw1 n"}) == (("S", "UW", "N"), "given")
-    assert pronounce("zorblax") == (("Z", "AO", "R", "B", "L", "AE", "K", "S"), "spelled")
-    assert pronounce("r2d2")[0] == ("AA", "R", "T", "UW", "D", "IY", "T", "UW")
-    assert pronounce("qwz") == (("K", "Y", "UW", "D", "AH", "B", "AH", "L", "Y", "UW", "Z", "EH", "D"), "spelled")
-    assert all(p in PHONEMES for p in pronounce("xqvthing")[0])
-    with pytest.raises(AlignError, match="pronunciation of 'soon': XX is not ARPAbet"):
-        pronounce("soon", pronunciations={"soon": "S XX N"})
-    with pytest.raises(AlignError, match="cannot pronounce 'ééé'"):
-        pronounce("ééé")
 
 
 def test_limit_edge_phones_moves_silence_in():
@@ -118,34 +82,6 @@ def test_compare_alignments_figures():
     assert result["frame_agreement"] == pytest.approx(0.95)
     with pytest.raises(AlignError, match="no 'phones' tier"):
         compare_alignments({"words": reference}, reference)
-
-
-# --- audio ----------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("width", [1, 2, 3, 4])
-def test_read_wav_widths_and_stereo(tmp_path, width):
-    t = np.arange(800) / 8000
-    left = 0.5 * np.sin(2 * np.pi * 440 * t)
-    stereo = np.stack([left, -0.5 * left + 0.25], axis=1)
-    path = tmp_path / "tone.wav"
-    write_wav(path, stereo, 8000, width)
-    samples, rate = read_wav(path)
-    assert rate == 8000 and samples.shape == (800,)
-    np.testing.assert_allclose(samples, stereo.mean(axis=1), atol=2.0 / (1 << (8 * width - 1)))
-
-
-def test_read_wav_errors(tmp_path):
-    with pytest.raises(DataError, match="no such file"):
-        read_wav(tmp_path / "none.wav")
-    bad = tmp_path / "bad.wav"
-    bad.write_bytes(b"RIFF\x00\x00\x00\x00WAVEjunk")
-    with pytest.raises(DataError, match=r"bad\.wav: not a PCM WAV file.*ffmpeg"):
-        read_wav(bad)
-    empty = tmp_path / "empty.wav"
-    write_wav(empty, np.zeros(0), 16000)
-    with pytest.raises(DataError, match="no samples"):
-        read_wav(empty)
 
 
 # --- pocketsphinx on the shared GRID audio -------------------------------------------
@@ -189,7 +125,7 @@ def test_resampled_stereo_audio(aligner, tmp_path):
     high = resample_poly(samples, 3, 1)
     stereo = np.stack([high, high], axis=1) * 0.9
     path = tmp_path / "stereo48k.wav"
-    write_wav(path, stereo, 48000)
+    write_pcm_wav(path, stereo, 48000)
     result = compare_alignments(reference, align(path, text, aligner=aligner))
     assert result["boundary_median"] < 0.02
     assert result["label_agreement"] > 0.95

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from dam_live.errors import TTSError
-from dam_live.sources.espeak import espeak_available, play_pcm, speak, write_wav
 from dam_live.phonemes import PHONEMES
+from dam_live.sources.espeak import espeak_available, play_pcm, speak
 
 pytestmark = pytest.mark.skipif(not espeak_available(), reason="libespeak-ng is not installed")
 
@@ -55,13 +55,13 @@ def test_rate_changes_the_duration():
 
 def test_wav_round_trip(tmp_path):
     speech = speak("map")
-    path = write_wav(tmp_path / "map.wav", speech.pcm, speech.sample_rate)
+    path = speech.write_wav(tmp_path / "map.wav")
     with wave.open(str(path), "rb") as wav:
         assert (wav.getnchannels(), wav.getsampwidth(), wav.getframerate()) == (1, 2, 22050)
         data = np.frombuffer(wav.readframes(wav.getnframes()), dtype="<i2")
     assert np.array_equal(data, speech.pcm)
     with pytest.raises(TTSError):
-        write_wav(tmp_path / "missing-dir" / "x.wav", speech.pcm, speech.sample_rate)
+        speech.write_wav(tmp_path / "missing-dir" / "x.wav")
 
 
 @pytest.mark.parametrize("text", ["", "   ", "x" * 30000])

@@ -4,7 +4,8 @@ import pytest
 
 from dam_live.errors import DamLiveError
 from dam_live.model import load_default_model
-from dam_live.sources.text import pronounce_word, text_to_events
+from dam_live.sources.lexicon import pronounce_word
+from dam_live.sources.text import text_to_events
 
 
 def test_text_to_events_uses_cmudict_and_mean_durations():
@@ -19,14 +20,8 @@ def test_text_to_events_uses_cmudict_and_mean_durations():
     assert fast[2].duration == pytest.approx(model.mean_duration("AE") / 2)
 
 
-def test_pronounce_word_reads_words_digits_and_spells_the_rest():
-    assert pronounce_word("map") == ["M", "AE", "P"]
-    assert pronounce_word("Map") == pronounce_word("map")
-    assert pronounce_word("42") == ["F", "AO", "R", "T", "UW"]  # digit by digit: four two
-    assert pronounce_word("zxq") == ["Z", "IY", "EH", "K", "S", "K", "Y", "UW"]  # letter names
-    assert pronounce_word("don't,") == pronounce_word("don't")
-    assert pronounce_word("...") == [] and pronounce_word("日本") == []
-    # text_to_events reads each word the same way
+def test_text_to_events_reads_each_word_as_pronounce_word():
+    # pronounce_word's own readings are tested in test_sources_lexicon.py
     model = load_default_model()
     phonemes = [e.phoneme for e in text_to_events("map 42 zxq", model) if e.phoneme != "sil"]
     assert phonemes == pronounce_word("map") + pronounce_word("42") + pronounce_word("zxq")

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dam_live import kernels
 from dam_live.events import PhonemeEvent
 from dam_live.io.capture import Utterance
+from dam_live.kernels.training import train_cm_loss
 from dam_live.model import DamModel, default_fallbacks
 from dam_live.synth import synthesize
 from dam_live.timeline import instances_from_events
@@ -81,7 +81,7 @@ def test_cohen_massaro_is_dam_with_order_zero():
     inst = instances_from_events(dam, utterance.events)
     n = inst.mu.size  # every instance its own CM "class", so theta can follow its duration
     theta = 1.0 / (2.0 * (dam.sigma[inst.cls] * inst.dspan) ** 2)
-    _, got, *_ = kernels.train_cm_loss(
+    _, got, *_ = train_cm_loss(
         utterance.times, [0, utterance.times.size], np.arange(n), inst.mu, [0, n],
         np.ones((n, C)), np.repeat(theta[:, None], C, 1), np.repeat(theta[:, None], C, 1), np.zeros((n, C)),
         dam.rest_pose + dam.coefficients[inst.cls, 0, :], power=2.0, targets=np.zeros((utterance.times.size, C)),

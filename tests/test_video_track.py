@@ -10,6 +10,7 @@ import pytest
 from dam_live.cli import main
 from dam_live.errors import DataError
 from dam_live.io.textgrid import read_phones
+from dam_live.io.wav import read_wav
 from dam_live.video.track import (
     HEAD_TEMPLATE,
     LIP_LANDMARK_IDS,
@@ -64,7 +65,7 @@ def test_similarity_fit_recovers_a_transform(rng):
     np.testing.assert_allclose(t, [1.0, -2.0, 0.5], atol=1e-10)
     _, mirror, _ = similarity_fit(points, points * np.array([-1, 1, 1]))
     assert np.linalg.det(mirror) == pytest.approx(1.0)  # never a reflection
-    with pytest.raises(ValueError):
+    with pytest.raises(DataError, match="P>=3"):
         similarity_fit(points[:2], moved[:2])
 
 
@@ -113,6 +114,8 @@ def test_lip_measures():
     assert m["lip_protrusion"] == pytest.approx(0.2)
     assert m["corner_lift"] == pytest.approx(0.05)
     assert lip_measures(np.stack([lips, lips]))["lip_open"].shape == (2,)
+    with pytest.raises(DataError, match=r"expected \(\.\.\., 40, 3\) lip landmarks"):
+        lip_measures(np.zeros((39, 3)))
 
 
 def test_csv_round_trip_keeps_failed_frames_empty(tmp_path, rng):
@@ -152,8 +155,6 @@ def test_probe_rejects_what_is_not_a_video(tmp_path):
 
 @pytest.mark.data
 def test_ffmpeg_frames_and_audio_of_a_shared_video(grid_dir, tmp_path):
-    from dam_live.sources.align import read_wav
-
     video = grid_dir / "video" / "bbaf3s.mpg"
     info = probe_video(video)
     assert (info.width, info.height, info.fps, info.has_audio) == (360, 288, 25.0, True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import pickle
 
 import pytest
 from hypothesis import given, settings
@@ -11,6 +12,7 @@ from hypothesis import strategies as st
 
 from dam_live.errors import DamLiveError, EventError, PhonemeError, ProtocolError
 from dam_live.events import PhonemeEvent
+from dam_live.wire.frames import encode_error as encode_transport_error
 from dam_live.wire.messages import (
     ERROR_CODES,
     EndMessage,
@@ -21,6 +23,7 @@ from dam_live.wire.messages import (
     PingMessage,
     StatsMessage,
     UtteranceMessage,
+    check_transport_message,
     encode_ack,
     encode_error,
     error_code,
@@ -258,8 +261,6 @@ def test_error_codes_from_any_exception():
 
 
 def test_protocol_error_code_keyword():
-    import pickle
-
     error = ProtocolError("bad", code="bad_json")
     assert (error.code, str(error)) == ("bad_json", "bad")
     assert ProtocolError("plain").code is None
@@ -277,3 +278,28 @@ def test_message_id_of_rejected_messages():
     assert message_id_of(b"\xff") is None
     assert message_id_of("[" * 60000) is None
     assert message_id_of('{"id": 1, "pad": "' + "x" * 70000 + '"}') is None
+
+
+@pytest.mark.parametrize(
+    "data, text",
+    [
+        (b"\x00\x01", '{"type":"error","code":"binary_not_accepted","message":"send JSON text messages"}'),
+        ('{"pad":"' + "x" * 2000 + '"}', '{"type":"error","code":"too_large","message":"messages are limited to 1024 bytes"}'),
+        ('{"pad":"' + "é" * 600 + '"}', '{"type":"error","code":"too_large","message":"messages are limited to 1024 bytes"}'),
+        ("{not json", '{"type":"error","code":"bad_json","message":"not JSON: Expecting property name enclosed in '
+                      'double quotes: line 1 column 2 (char 1)"}'),
+        ("[1, 2]", '{"type":"error","code":"bad_message","message":"a message must be a JSON object"}'),
+    ],
+)
+def test_transport_checks_answer_with_the_transport_errors(data, text):
+    with pytest.raises(ProtocolError) as info:
+        check_transport_message(data, max_bytes=1024)
+    assert encode_transport_error(info.value.code, str(info.value)) == text
+
+
+def test_transport_checks_pass_messages_on_and_take_hello_as_sent():
+    assert check_transport_message('{"type":"phonemes","phonemes":[]}') is None
+    assert check_transport_message('{"phoneme":"AA","start":NaN}') is None  # the runner answers that one
+    assert check_transport_message('{"type":"hello","token":"t","format":"binary","id":3}') == HelloMessage("t", "binary")
+    assert check_transport_message('{"type":"hello","token":5,"format":7}') == HelloMessage(5, 7)  # checked by the transport
+    assert check_transport_message('{"type":"hello","pad":"' + "x" * 100 + '"}', max_bytes=None) == HelloMessage(None)

@@ -17,11 +17,27 @@ from pathlib import Path
 import numpy as np
 
 from ..events import PhonemeEvent
+from ..kernels import evaluate_streams
 from ..model import DamModel, default_fallbacks, load_default_model
 from ..phonemes import PHONEMES
+from ..reference import evaluate_reference
 from ..retarget import ARKIT_NAMES as ARKIT_52
+from ..stream import StreamBank, StreamingEvaluator
+from ..synth import evaluate_instances, frame_times, synthesize
+from ..timeline import instances_from_events
 
-__all__ = ["synthetic_model", "speech_events", "run_core_benchmarks", "ARKIT_52"]
+__all__ = [
+    "synthetic_model",
+    "speech_events",
+    "frame_latencies",
+    "bench_offline",
+    "bench_stream",
+    "bench_many_streams",
+    "bench_first_frame",
+    "run_core_benchmarks",
+    "ARKIT_52",
+]
+
 
 def synthetic_model(*, n_channels: int = 52, order: int = 3, seed: int = 0) -> DamModel:
     """A random full-size model (40 classes, ARKit channel names) for timing."""
@@ -68,10 +84,7 @@ def _best_rate(fn, count: int, repeats: int = 3) -> float:
 
 
 def bench_offline(model: DamModel, *, seconds: float = 120.0, fps: float = 60.0) -> dict:
-    from ..reference import evaluate_reference
-    from ..synth import evaluate_instances, frame_times, synthesize
-    from ..timeline import instances_from_events
-
+    """Offline synthesis frames/s, and the NumPy reference's on a 5 s clip."""
     events = speech_events(seconds)
     times = frame_times(seconds, fps)
     synthesize(model, events[:5], times[:5])  # compile / load outside the timing
@@ -92,25 +105,40 @@ def bench_offline(model: DamModel, *, seconds: float = 120.0, fps: float = 60.0)
     }
 
 
-def bench_stream(model: DamModel, *, seconds: float = 60.0, fps: float = 60.0, lookahead: float = 0.1) -> dict:
-    """Per-frame latency of StreamingEvaluator.frame with live-like pushes."""
-    from ..stream import StreamingEvaluator
+def frame_latencies(
+    model: DamModel, *, seconds: float = 60.0, fps: float = 60.0, lookahead: float = 0.1
+) -> np.ndarray:
+    """Microseconds that StreamingEvaluator.frame takes for each frame.
 
+    Frames at ``i / fps`` for *seconds* of :func:`speech_events`, each
+    phoneme pushed when it comes within *lookahead* of the frame time, as
+    a live server does (the pushes are not timed).
+
+    Returns
+    -------
+    np.ndarray [shape=(int(seconds * fps),), microseconds]
+    """
     events = speech_events(seconds)
     StreamingEvaluator(model).frame(0.0)  # compile / load outside the timing
     stream = StreamingEvaluator(model)
-    latencies = []
+    latencies = np.empty(int(seconds * fps))
     pushed = 0
     clock = time.perf_counter_ns
-    for i in range(int(seconds * fps)):
+    for i in range(latencies.size):
         t = i / fps
         while pushed < len(events) and events[pushed].start <= t + lookahead:
             stream.push(events[pushed])
             pushed += 1
         begin = clock()
         stream.frame(t)
-        latencies.append(clock() - begin)
-    us = np.array(latencies) / 1000.0
+        latencies[i] = clock() - begin
+    return latencies / 1000.0
+
+
+def bench_stream(model: DamModel, *, seconds: float = 60.0, fps: float = 60.0, lookahead: float = 0.1) -> dict:
+    """Per-frame latency of StreamingEvaluator.frame with live-like pushes
+    (percentiles of :func:`frame_latencies`)."""
+    us = frame_latencies(model, seconds=seconds, fps=fps, lookahead=lookahead)
     return {
         "stream_p50_us": float(np.percentile(us, 50)),
         "stream_p99_us": float(np.percentile(us, 99)),
@@ -125,10 +153,6 @@ def bench_many_streams(
     """StreamBank.tick over many talking streams, as a server runs it: each
     tick pushes the phonemes that came due (start <= t + lookahead), then
     evaluates every stream; also the bare kernel on the same windows."""
-    from .. import kernels
-    from ..stream import StreamBank
-    from ..synth import model_kernel_args
-
     seconds = ticks / fps + 1.0
     offsets = np.random.default_rng(0).uniform(0, 0.5, n_streams)
     due = []
@@ -150,17 +174,15 @@ def bench_many_streams(
     elapsed = time.perf_counter() - begin
     tick_rate = ticks * n_streams / elapsed
 
-    a = model_kernel_args(model)
+    args = model.kernel_args()
     arr = bank._arrays
     out = np.empty((n_streams, model.n_channels))
     times = (ticks - 1) / fps + offsets
 
     def run_kernel() -> None:
         for _ in range(ticks):
-            kernels.evaluate_streams(
-                times, arr["count"], arr["cls"], arr["mu"], arr["dur"], arr["dspan"], arr["fade"], 0.15,
-                a["coef"], a["span_before"], a["span_after"], a["weight"], a["truncation"], a["epsilon"],
-                a["reach"], a["normalised"], a["shared_span"], a["hold_ends"], a["laplace"], a["rest"], out,
+            evaluate_streams(
+                args, times, arr["count"], arr["cls"], arr["mu"], arr["dur"], arr["dspan"], arr["fade"], 0.15, out
             )
 
     kernel_rate = _best_rate(run_kernel, ticks * n_streams)

@@ -1,8 +1,10 @@
 """Live transport benchmarks over loopback (figures are printed, never asserted).
 
-:func:`run_live_benchmarks` measures, with a real :class:`LiveServer`
-running in a background thread (its own event loop, the real clock) and
-real clients on 127.0.0.1:
+:func:`run_live_benchmarks` measures, with a real
+:class:`~dam_live.live.server.LiveServer` (made by
+:func:`~dam_live.live.server.build_server`, as ``dam-live serve`` makes
+it) running in a background thread (its own event loop, the real clock)
+and real clients on 127.0.0.1:
 
 latency
     A WebSocket client times, on its side, (a) a phoneme that starts at the
@@ -37,10 +39,13 @@ streams
     ``per_stream_ms`` is the slope of median tick CPU work over the stream count
     (least squares over the trials), and ``estimated_streams_at_half_cpu``
     the count whose median work is half a period: an estimate that the
-    machine's noise does not move much. The peers of this part (a UDP sink
+    machine's noise does not move much. Each stream is fed as its own
+    client (its own phoneme rate limit). The peers of this part (a UDP sink
     for the VMC datagrams and a WebSocket client) run in a child process: in
     the server's process every loopback datagram would wake a receiving
-    thread and hand it the GIL.
+    thread and hand it the GIL. That process imports this module too, so
+    the server's (numba) modules are imported inside the functions that
+    need them.
 
 ``summary`` repeats the headline figures: latency added beyond the
 lookahead (p50, p99), frame-interval jitter p99 at the WebSocket and VMC
@@ -54,15 +59,26 @@ are pessimistic for a server running alone.
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import json
 import math
+import os
 import socket
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+from websockets.asyncio.client import connect
+
+from ..errors import BenchmarkError
+from ..live.clock import MonotonicClock
+from ..live.config import OutputConfig, ServeConfig, StreamConfig
+from ..wire.messages import PhonemesMessage, UtteranceMessage
 
 __all__ = ["run_live_benchmarks", "main"]
 
@@ -82,16 +98,37 @@ _TEXT = (
 )
 
 
-class _ServerThread:
-    """A LiveServer with a WebSocket FrameServer on an ephemeral port, in a thread."""
+#: The WebSocket server's limits: a few clients, many messages.
+_WS_LIMITS = {"max_clients": 4, "messages_per_second": 1000}
 
-    def __init__(self, make_runner: Callable[[float], Any], *, on_tick: Callable | None = None) -> None:
-        self._make_runner = make_runner
+
+def _config(streams: list, *, fps: float, lookahead: float) -> ServeConfig:
+    """A serve config: *streams* of (name, output types in order), the
+    WebSocket server on an ephemeral loopback port; ``vmc`` outputs send to
+    the port given as ``("vmc", port)``."""
+
+    def output(spec: Any) -> OutputConfig:
+        if isinstance(spec, tuple):
+            return OutputConfig(spec[0], "127.0.0.1", spec[1])
+        return OutputConfig(spec)
+
+    return ServeConfig(
+        streams=[StreamConfig(name, outputs=[output(o) for o in outputs]) for name, outputs in streams],
+        fps=fps, lookahead=lookahead, ws=("127.0.0.1", 0), limits=dict(_WS_LIMITS),
+    )  # fmt: skip
+
+
+class _ServerThread:
+    """The server of a config (:func:`~dam_live.live.server.build_server`), in a thread."""
+
+    def __init__(self, config: Any, *, on_tick: Callable | None = None) -> None:
+        self._config = config
         self._on_tick = on_tick
         self.ready = threading.Event()
         self.error: BaseException | None = None
         self.server: Any = None
         self.runner: Any = None
+        self.clock: Any = None
         self.port = 0
         self.loop: asyncio.AbstractEventLoop | None = None
         self.thread = threading.Thread(target=self._main, name="dam-live-bench-server", daemon=True)
@@ -104,17 +141,14 @@ class _ServerThread:
             self.ready.set()
 
     async def _serve(self) -> None:
-        from ..live.clock import MonotonicClock
-        from ..live.config import make_frame_server
-        from ..live.runner import LiveServer
+        from ..live.server import build_server  # heavy (numba): not in the peer process
 
-        clock = MonotonicClock()
+        self.clock = MonotonicClock()
         self.loop = asyncio.get_running_loop()
-        self.runner = self._make_runner(clock.now())
-        ws = make_frame_server("127.0.0.1", 0, limits={"max_clients": 4, "messages_per_second": 1000})
-        self.server = LiveServer(self.runner, clock=clock, ws=ws, on_tick=self._on_tick)
+        self.server = build_server(self._config, clock=self.clock, on_tick=self._on_tick)
+        self.runner = self.server.runner
         await self.server.start()
-        self.port = ws.port
+        self.port = self.server.ws.port
         self.ready.set()
         try:
             await self.server.run()
@@ -181,28 +215,22 @@ class _UdpCounter:
 
 
 def _latency_and_jitter(*, samples: int, jitter_s: float, fps: float, lookahead: float, progress) -> dict:
-    from websockets.asyncio.client import connect
-
     from ..model import load_default_model
-    from ..live.runner import LiveRunner, StreamSpec, VmcOutput, WebSocketOutput
-
     from ..sources.text import text_to_events
 
     model = load_default_model()
     events = text_to_events(_TEXT, model, start=0.0)  # loads the CMU dictionary before the clock runs
     vmc = _UdpCounter(timestamps=True)
     lateness: list[float] = []
-
-    def make_runner(t0: float):
-        spec = StreamSpec("main", model, outputs=[WebSocketOutput(), VmcOutput(port=vmc.port)])
-        return LiveRunner([spec], t0=t0, fps=fps, lookahead=lookahead)
+    config = _config([("main", ["ws", ("vmc", vmc.port)])], fps=fps, lookahead=lookahead)
 
     def on_tick(result) -> None:
         lateness.append(result.tick.late)
 
     results: dict[str, Any] = {}
-    with _ServerThread(make_runner, on_tick=on_tick) as server:
+    with _ServerThread(config, on_tick=on_tick) as server:
         runner = server.runner
+        clock = server.clock  # the server's clock: client and server share this process
 
         async def client() -> None:
             async with connect(f"ws://127.0.0.1:{server.port}/", max_size=None) as ws:
@@ -223,7 +251,7 @@ def _latency_and_jitter(*, samples: int, jitter_s: float, fps: float, lookahead:
                     while time.perf_counter() < settle:
                         await ws.recv()
                     await asyncio.sleep(float(rng.uniform(0.0, 1.0 / fps)))
-                    sent = time.monotonic()  # the server's clock: same process
+                    sent = clock.now()
                     onset = sent - runner.t0 + onset_shift
                     await ws.send(json.dumps({"phoneme": "AA", "start": round(onset, 6), "end": round(onset + 0.15, 6)}))
                     got_first = got_onset = None
@@ -231,7 +259,7 @@ def _latency_and_jitter(*, samples: int, jitter_s: float, fps: float, lookahead:
                         frame = json.loads(await ws.recv())
                         if frame.get("type") != "frame":
                             continue
-                        arrived = time.monotonic()
+                        arrived = clock.now()
                         due_to_client.append(arrived - (runner.t0 + frame["seq"] / fps))
                         if got_first is None and frame["weights"]["JawOpen"] > rest_jaw + 1e-4:
                             got_first = arrived
@@ -262,14 +290,14 @@ def _latency_and_jitter(*, samples: int, jitter_s: float, fps: float, lookahead:
                 vmc.arrivals.clear()
                 skipped_before = runner.clock.skipped
                 arrivals: list[float] = []
-                start = time.monotonic() - runner.t0 + 0.2
+                start = clock.now() - runner.t0 + 0.2
                 span = events[-1].end
                 pushed_until = -1.0
                 end = time.perf_counter() + jitter_s
                 await ws.send(json.dumps({"type": "utterance", "start": round(start, 6)}))
                 loop_index = 0
                 while time.perf_counter() < end:
-                    now_rel = time.monotonic() - runner.t0 - start
+                    now_rel = clock.now() - runner.t0 - start
                     if now_rel + 1.0 > pushed_until:  # keep ~1 s of speech queued
                         offset = loop_index * (span + 0.1)
                         batch = [{"phoneme": e.phoneme, "start": round(e.start + offset, 5), "end": round(e.end + offset, 5)}
@@ -320,7 +348,6 @@ def _peer_main() -> None:
     and writes ``{"event": "done", "received", "datagrams"}``. End of input
     ends it.
     """
-    import sys
 
     def send(message: dict) -> None:
         sys.stdout.write(json.dumps(message) + "\n")
@@ -341,8 +368,6 @@ def _peer_main() -> None:
 
 
 async def _peer_client(job: dict, send: Callable[[dict], None], sink: "_UdpCounter") -> tuple[int, int]:
-    from websockets.asyncio.client import connect
-
     received = 0
     async with connect(f"ws://127.0.0.1:{job['ws_port']}/", max_size=None) as ws:
         await ws.recv()  # welcome
@@ -363,11 +388,6 @@ class _Peers:
     multiprocessing's spawn would re-run ``python -m dam_live``)."""
 
     def __init__(self) -> None:
-        import os
-        import subprocess
-        import sys
-        from pathlib import Path
-
         root = str(Path(__file__).resolve().parents[2])  # the folder holding dam_live
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
         self.process = subprocess.Popen(
@@ -391,13 +411,13 @@ class _Peers:
     def _receive(self, timeout: float) -> dict:
         with self._arrived:
             if not self._arrived.wait_for(lambda: self._lines, timeout):
-                raise RuntimeError("the benchmark's peer process did not answer")
+                raise BenchmarkError("the benchmark's peer process did not answer")
             line = self._lines.pop(0)
         if not line:
-            raise RuntimeError(f"the benchmark's peer process ended (exit code {self.process.poll()})")
+            raise BenchmarkError(f"the benchmark's peer process ended (exit code {self.process.poll()})")
         message = json.loads(line)
         if message.get("event") == "error":
-            raise RuntimeError(f"benchmark peer failed: {message['error']}")
+            raise BenchmarkError(f"benchmark peer failed: {message['error']}")
         return message
 
     def measure(self, ws_port: int, seconds: float, on_start: Callable[[], None]) -> tuple[int, int]:
@@ -421,38 +441,34 @@ class _Peers:
 def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: float, peers: _Peers) -> dict:
     from ..model import load_default_model
     from ..sources.text import text_to_events
-    from ..wire.messages import PhonemesMessage, UtteranceMessage
-    from ..live.runner import LiveRunner, StreamSpec, VmcOutput, WebSocketOutput
 
     model = load_default_model()
     events = text_to_events(_TEXT, model, start=0.0)
     span = events[-1].end + 0.1
     state: dict[str, Any] = {"loops": [0] * n_streams}
     tick_times: list[float] = []
-
-    def make_runner(t0: float):
-        ws_out = WebSocketOutput()
-        specs = [
-            StreamSpec(f"s{i}", model, outputs=[VmcOutput(port=peers.udp_port), ws_out]) for i in range(n_streams)
-        ]
-        return LiveRunner(specs, t0=t0, fps=fps, lookahead=lookahead, event_burst=1e6, events_per_second=1e6)
+    names = [f"s{i}" for i in range(n_streams)]
+    config = _config([(name, [("vmc", peers.udp_port), "ws"]) for name in names], fps=fps, lookahead=lookahead)
 
     def on_tick(result) -> None:
+        # Each stream is its own client (a TTS bridge per avatar): its own
+        # phoneme rate limit.
         runner = server.runner
         t = result.stream_time
         if "start" not in state:
             state["start"] = t + 0.05
-            for i in range(n_streams):
-                runner.handle_message(UtteranceMessage(f"s{i}", state["start"] + 0.01 * i), now=runner.t0 + t)
-        for i in range(n_streams):
+            for i, name in enumerate(names):
+                runner.handle_message(UtteranceMessage(name, state["start"] + 0.01 * i), now=runner.t0 + t,
+                                      client=name)
+        for i, name in enumerate(names):
             queued_until = state["loops"][i] * span
             if t - state["start"] + 1.0 > queued_until:
                 offset = queued_until
                 batch = tuple(type(e)(e.phoneme, e.start + offset, e.end + offset) for e in events)
-                runner.handle_message(PhonemesMessage(f"s{i}", batch), now=runner.t0 + t)
+                runner.handle_message(PhonemesMessage(name, batch), now=runner.t0 + t, client=name)
                 state["loops"][i] += 1
 
-    server = _ServerThread(make_runner, on_tick=on_tick)
+    server = _ServerThread(config, on_tick=on_tick)
     cpu_ticks: list[float] = []
     with server:
         cpu_clock = _thread_cpu_clock(server.thread)
@@ -621,8 +637,6 @@ def run_live_benchmarks(
     jitter_s = duration_s if duration_s is not None else (3.0 if quick else 60.0)
     samples = latency_samples if latency_samples is not None else (10 if quick else 40)
     trial_s = stream_trial_s if stream_trial_s is not None else (1.5 if quick else 5.0)
-    import os
-
     results: dict[str, Any] = {"summary": {}, "machine": {"cpus": os.cpu_count()}, "fps": fps, "lookahead_s": lookahead}
     results.update(_latency_and_jitter(samples=samples, jitter_s=jitter_s, fps=fps, lookahead=lookahead, progress=progress))
     results["streams"] = _capacity(seconds=trial_s, fps=fps, lookahead=lookahead, max_streams=max_streams, progress=progress)
@@ -651,9 +665,6 @@ def _summary(results: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m dam_live.bench.live [--quick] [--duration S] [--json]``."""
-    import argparse
-    import sys
-
     parser = argparse.ArgumentParser(prog="python -m dam_live.bench.live", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--duration", type=float, help="jitter seconds (default 60, quick 3)")

@@ -118,8 +118,8 @@ def _pronunciations(args: argparse.Namespace) -> dict[str, str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..sources.align import Aligner, align, compare_alignments
     from ..io.textgrid import write_textgrid
+    from ..sources.align import Aligner, align, compare_alignments
 
     if args.max_edge_phone < 0:
         raise ConfigError(f"--max-edge-phone must be 0 or more seconds, got {args.max_edge_phone}")

@@ -282,31 +282,11 @@ def _run_compare(args: argparse.Namespace) -> int:
 
 
 def _audio_duration(path: str) -> float:
-    """Length of an audio file in seconds (WAV by the stdlib, else ffprobe)."""
-    import wave
-
-    from ..errors import ConfigError
+    """Length of the --wav audio file in seconds (:func:`dam_live.io.media.audio_duration`)."""
+    from ..errors import ConfigError, DataError
+    from ..io.media import audio_duration
 
     try:
-        with wave.open(str(path), "rb") as handle:
-            return handle.getnframes() / float(handle.getframerate())
-    except (wave.Error, EOFError):
-        pass
-    except OSError as error:
-        raise ConfigError(f"--wav: cannot read {path}: {error}") from None
-    import shutil
-    import subprocess
-
-    probe = shutil.which("ffprobe")
-    if probe is None:
-        raise ConfigError(f"--wav: {path} is not a WAV file and ffprobe is not installed to read it")
-    result = subprocess.run(
-        [probe, "-v", "error", "-show_entries", "format=duration", "-of", "csv=p=0", str(path)],
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
-    try:
-        return float(result.stdout.strip())
-    except ValueError:
-        raise ConfigError(f"--wav: cannot read the length of {path}: {result.stderr.strip()[:200]}") from None
+        return audio_duration(path)
+    except DataError as error:
+        raise ConfigError(f"--wav: {error}") from None

@@ -1,12 +1,22 @@
-"""``dam-live serve``: the live server (phoneme messages in, blend weights out)."""
+"""``dam-live serve``: the live server (phoneme messages in, blend weights out).
+
+Only the command line: the flags are merged into the config
+(:func:`dam_live.live.config.config_from_flags`) and the server comes from
+:func:`dam_live.live.server.build_server`.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import signal
 import sys
 
-__all__ = ["register", "run"]
+from ..errors import ConfigError
+from ..live.config import ServeConfig, config_from_flags
+
+__all__ = ["register", "run", "config_from_args"]
 
 _DESCRIPTION = """\
 Run the live lip-sync server: timed phonemes in (WebSocket, stdin or OSC),
@@ -79,113 +89,33 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=run)
 
 
-def build(args: argparse.Namespace):
-    """(ServeConfig, list of StreamSpec, WebSocketOutput or None) from the flags."""
-    from ..errors import ConfigError
-    from ..live.config import (
-        DEFAULT_PORTS,
-        OutputConfig,
-        ServeConfig,
-        StreamConfig,
-        build_stream_specs,
-        load_config,
-        outputs_from_flags,
-        parse_host_port,
-    )
-    from ..live.runner import WebSocketOutput
-
-    if args.config:
-        config = load_config(args.config)
-        if args.model or args.retarget:
-            first = config.streams[0]
-            first.model = args.model or first.model
-            first.retarget = args.retarget or first.retarget
-    else:
-        config = ServeConfig(streams=[StreamConfig(args.stream, args.model or "default", args.retarget or "arkit")])
-    if args.gain is not None:
-        config.streams[0].gain = args.gain  # checked by the retargeter
-    if args.fps is not None:
-        config.fps = args.fps
-    if args.lookahead is not None:
-        config.lookahead = args.lookahead
-    if args.ws:
-        config.ws = parse_host_port(args.ws, default_port=DEFAULT_PORTS["ws"], what="--ws")
-    if args.osc_in:
-        config.osc_in = parse_host_port(args.osc_in, default_port=DEFAULT_PORTS["osc_in"], what="--osc-in")
-    config.token = args.token or os.environ.get("DAM_LIVE_TOKEN") or config.token
-    for key in ("max_clients", "max_message_bytes", "events_per_second"):
-        value = getattr(args, key)
-        if value is not None:
-            if not value > 0:
-                raise ConfigError(f"--{key.replace('_', '-')} must be positive, got {value!r}")
-            config.limits[key] = value
-    if config.ws is None and not args.stdin and config.osc_in is None:
-        config.ws = ("127.0.0.1", DEFAULT_PORTS["ws"])  # a server needs some input
-    first = config.streams[0]
-    first.outputs.extend(
-        outputs_from_flags(
-            vmc=args.vmc, vrchat=args.vrchat, livelink=args.livelink,
-            vmc_bundled=not args.vmc_unbundled, vrchat_prefix=args.vrchat_prefix,
-        )
-    )
-    if config.ws is not None and not args.config and not any(o.type == "ws" for o in first.outputs):
-        first.outputs.append(OutputConfig("ws"))
-    ws_output = WebSocketOutput() if config.ws is not None else None
-    if ws_output is None and any(o.type == "ws" for s in config.streams for o in s.outputs):
-        raise ConfigError("a stream has a ws output but no WebSocket server is configured (--ws or \"ws\")")
-    specs = build_stream_specs(config, fps=config.fps or 60.0, ws_output=ws_output)
-    return config, specs, ws_output
+def config_from_args(args: argparse.Namespace) -> ServeConfig:
+    """The flags as a :class:`~dam_live.live.config.ServeConfig` (over ``--config`` if given)."""
+    return config_from_flags(
+        config=args.config, stream=args.stream, model=args.model, retarget=args.retarget, gain=args.gain,
+        fps=args.fps, lookahead=args.lookahead, ws=args.ws, osc_in=args.osc_in, stdin=args.stdin,
+        token=args.token or os.environ.get("DAM_LIVE_TOKEN"),
+        limits={"max_clients": args.max_clients, "max_message_bytes": args.max_message_bytes,
+                "events_per_second": args.events_per_second},
+        vmc=args.vmc, vrchat=args.vrchat, livelink=args.livelink, vmc_bundled=not args.vmc_unbundled,
+        vrchat_prefix=args.vrchat_prefix,
+    )  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
+    import asyncio  # here: every dam-live command imports this module
+
+    return asyncio.run(_serve(args, config_from_args(args)))
+
+
+async def _serve(args: argparse.Namespace, config: ServeConfig) -> int:
     import asyncio
 
-    config, specs, ws_output = build(args)
-    return asyncio.run(_serve(args, config, specs))
-
-
-async def _serve(args: argparse.Namespace, config, specs) -> int:
-    import asyncio
-    import json
-    import signal
-
-    from .. import kernels
     from ..live.clock import MonotonicClock
-    from ..live.config import make_frame_server
-    from ..live.runner import DEFAULT_LOOKAHEAD, LiveRunner, LiveServer
-    from ..live.inputs import OscInSource, StdinSource
+    from ..live.inputs import OscInSource
+    from ..live.server import build_server
 
-    kernels.warm_up()  # before t0, so the first ticks are not late
-    clock = MonotonicClock()
-    runner_limits = {k: config.limits[k] for k in ("max_message_bytes", "events_per_second") if k in config.limits}
-    if "max_events" in config.limits:
-        runner_limits["max_events"] = config.limits["max_events"]
-    runner = LiveRunner(
-        specs,
-        t0=clock.now(),
-        fps=config.fps or 60.0,
-        lookahead=DEFAULT_LOOKAHEAD if config.lookahead is None else config.lookahead,
-        **runner_limits,
-    )
-    ws = None
-    if config.ws is not None:
-        ws = make_frame_server(*config.ws, token=config.token, limits=config.limits, clock=clock)
-    sources = []
-    if args.stdin:
-        sources.append(StdinSource())
-    osc = None
-    if config.osc_in is not None:
-        from ..live.config import is_loopback
-
-        if not is_loopback(config.osc_in[0]):
-            import logging
-
-            logging.getLogger(__name__).warning(
-                "OSC input on %s: UDP has no token, anyone who can reach it can drive the avatar", config.osc_in[0]
-            )
-        osc = OscInSource(host=config.osc_in[0], port=config.osc_in[1])
-        sources.append(osc)
-    server = LiveServer(runner, clock=clock, ws=ws, sources=sources)
+    server = build_server(config, clock=MonotonicClock(), stdin=args.stdin)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
@@ -196,17 +126,20 @@ async def _serve(args: argparse.Namespace, config, specs) -> int:
         await server.start()
     except OSError as error:
         await server.close()
-        from ..errors import ConfigError
-
         raise ConfigError(f"cannot open a socket: {error.strerror or error}") from None
+    except BaseException:
+        await server.close()
+        raise
+    runner = server.runner
     parts = []
-    if ws is not None:
-        parts.append(f"ws {ws.url}")
-    if osc is not None:
-        parts.append(f"osc-in udp://{osc.host}:{osc.port}")
+    if server.ws is not None:
+        parts.append(f"ws {server.ws.url}")
+    for source in server.sources:
+        if isinstance(source, OscInSource):
+            parts.append(f"osc-in udp://{source.host}:{source.port}")
     if args.stdin:
         parts.append("stdin")
-    names = ", ".join(s.name for s in specs)
+    names = ", ".join(s.name for s in runner.specs)
     print(
         f"dam-live serve: listening on {'; '.join(parts)} | streams: {names} | "
         f"{runner.fps:g} fps, lookahead {runner.lookahead:g} s",

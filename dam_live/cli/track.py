@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from ..errors import ConfigError
+
 __all__ = ["register"]
 
 _DESCRIPTION = """\
@@ -70,8 +72,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _target(option: str | None, video: Path, suffix: str, many: bool, flag: str) -> Path | None:
-    from ..errors import ConfigError
-
     if option is None:
         return None
     path = Path(option)
@@ -84,7 +84,6 @@ def _target(option: str | None, video: Path, suffix: str, many: bool, flag: str)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..errors import ConfigError
     from ..video.track import DEFAULT_MAX_FIT_RMS, extract_audio, probe_video, track_video, write_track_csv
 
     max_fit = DEFAULT_MAX_FIT_RMS if args.max_fit_rms is None else args.max_fit_rms

@@ -1,4 +1,10 @@
-"""The ``dam-live serve --config FILE`` format, and HOST:PORT parsing.
+"""What a live server is made of: the ``dam-live serve --config FILE``
+format, the command line's flags merged into it, and HOST:PORT parsing.
+
+Pure and light (no model, socket or numba import): a :class:`ServeConfig`
+comes from :func:`load_config` / :func:`config_from_dict` (a file) and
+:func:`config_from_flags` (the ``serve`` and ``say`` flags, over a file
+or not); :func:`dam_live.live.server.build_server` turns it into a server.
 
 A config file is JSON::
 
@@ -62,10 +68,8 @@ __all__ = [
     "is_loopback",
     "load_config",
     "config_from_dict",
-    "build_output",
-    "build_stream_specs",
     "outputs_from_flags",
-    "make_frame_server",
+    "config_from_flags",
 ]
 
 OUTPUT_TYPES = ("vmc", "vrchat", "livelink", "ws")
@@ -317,51 +321,6 @@ def load_config(path: str | os.PathLike) -> ServeConfig:
     return config_from_dict(data, where=str(path), base=path.resolve().parent)
 
 
-def build_output(config: OutputConfig, *, fps: float = 60.0) -> Any:
-    """The runner output object for one output config."""
-    from .runner import LiveLinkOutput, VmcOutput, VRChatOutput, WebSocketOutput
-
-    options = config.options
-    if config.type == "vmc":
-        return VmcOutput(host=config.host, port=config.port, bundled=options.get("bundled", True),
-                         target=options.get("retarget"))
-    if config.type == "vrchat":
-        return VRChatOutput(host=config.host, port=config.port, prefix=options.get("prefix", "FT/v2/"),
-                            target=options.get("retarget", "vrchat"))
-    if config.type == "livelink":
-        return LiveLinkOutput(host=config.host, port=config.port, subject=options.get("subject"), fps=int(round(fps)))
-    return WebSocketOutput()
-
-
-def build_stream_specs(config: ServeConfig, *, fps: float = 60.0, ws_output: Any = None) -> list:
-    """StreamSpecs with loaded models and built outputs.
-
-    Streams naming the same model file get the same model object (one
-    bank). Every ``ws`` output of every stream is the single *ws_output*
-    object when given (one WebSocket server per process).
-    """
-    from ..model import load_default_model, load_model
-    from .runner import StreamSpec
-
-    models: dict[str, Any] = {}
-    specs = []
-    for stream in config.streams:
-        key = stream.model if stream.model == "default" else os.path.realpath(stream.model)
-        if key not in models:
-            models[key] = load_default_model() if key == "default" else load_model(stream.model)
-        outputs = []
-        for out in stream.outputs:
-            if out.type == "ws" and ws_output is not None:
-                outputs.append(ws_output)
-            else:
-                outputs.append(build_output(out, fps=fps))
-        specs.append(
-            StreamSpec(stream.name, models[key], retarget=stream.retarget, target_prefix=stream.target_prefix,
-                       outputs=outputs, offset=stream.offset, gain=stream.gain)
-        )
-    return specs
-
-
 def outputs_from_flags(
     *,
     vmc: str | None = None,
@@ -387,39 +346,98 @@ def outputs_from_flags(
     return outputs
 
 
-def make_frame_server(
-    host: str,
-    port: int,
+def config_from_flags(
     *,
+    config: str | os.PathLike | None = None,
+    stream: str = "main",
+    model: str | None = None,
+    retarget: str | None = None,
+    gain: float | None = None,
+    fps: float | None = None,
+    lookahead: float | None = None,
+    ws: str | None = None,
+    osc_in: str | None = None,
+    stdin: bool = False,
     token: str | None = None,
-    limits: dict | None = None,
-    clock: Any = None,
-) -> Any:
-    """The WebSocket :class:`~dam_live.live.websocket.FrameServer` for the CLI.
+    limits: dict[str, float] | None = None,
+    vmc: str | None = None,
+    vrchat: str | None = None,
+    livelink: str | None = None,
+    vmc_bundled: bool = True,
+    vrchat_prefix: str = "FT/v2/",
+    default_ws: bool = True,
+) -> ServeConfig:
+    """The config of a command line: a config file (or one stream) with the flags merged in.
 
-    *limits* keys: ``max_message_bytes`` (65536), ``max_clients`` (8),
-    ``messages_per_second`` (100). Warns when binding beyond loopback
-    without a token.
+    Parameters
+    ----------
+    config : path, optional
+        A config file (``--config``); without it, one stream named *stream*.
+    stream : str, default "main"
+        Name of that stream.
+    model, retarget : str, optional
+        Model file and rig mapping of the first stream (``--model``,
+        ``--retarget``); default the file's, else the embedded model and "arkit".
+    gain, fps, lookahead : float, optional
+        Override the first stream's gain and the file's fps and lookahead.
+    ws, osc_in : str, optional
+        ``HOST:PORT`` of the WebSocket server and of the OSC input.
+    stdin : bool, default False
+        Messages also come from stdin (then no WebSocket server is implied).
+    token : str, optional
+        WebSocket token (else the file's).
+    limits : dict, optional
+        ``max_clients``, ``max_message_bytes``, ``events_per_second``
+        (``None`` values are ignored); each must be positive.
+    vmc, vrchat, livelink : str, optional
+        ``HOST:PORT`` outputs added to the first stream (see
+        :func:`outputs_from_flags`).
+    vmc_bundled : bool, default True
+    vrchat_prefix : str, default "FT/v2/"
+    default_ws : bool, default True
+        With no input named (no *ws*, *osc_in* or *stdin*, none in the
+        file), serve a WebSocket on 127.0.0.1:8765 (``dam-live serve``;
+        ``dam-live say`` has no inputs and passes False).
+
+    Without a config file, a WebSocket server means the first stream sends
+    its frames there (a ``ws`` output).
+
+    Raises
+    ------
+    ConfigError
+        A bad file, address or limit (naming the flag).
     """
-    import logging
-
-    from .websocket import FrameServer
-
-    limits = limits or {}
-    if not is_loopback(host) and token is None:
-        logging.getLogger(__name__).warning(
-            "WebSocket server on %s without a token: anyone who can reach it can drive the avatar "
-            "(use --token or bind 127.0.0.1)", host,
-        )
-    rate = float(limits.get("messages_per_second", 100.0))
-    kwargs = {} if clock is None else {"clock": clock.now}
-    return FrameServer(
-        host=host,
-        port=port,
-        token=token,
-        max_message_size=int(limits.get("max_message_bytes", 65536)),
-        max_clients=int(limits.get("max_clients", 8)),
-        inbound_rate=rate,
-        inbound_burst=max(rate, 1.0),
-        **kwargs,
+    if config is not None:
+        result = load_config(config)
+        first = result.streams[0]
+        first.model = model or first.model
+        first.retarget = retarget or first.retarget
+    else:
+        result = ServeConfig(streams=[StreamConfig(stream, model or "default", retarget or "arkit")])
+        first = result.streams[0]
+    if gain is not None:
+        first.gain = gain  # checked by the retargeter
+    if fps is not None:
+        result.fps = fps
+    if lookahead is not None:
+        result.lookahead = lookahead
+    if ws:
+        result.ws = parse_host_port(ws, default_port=DEFAULT_PORTS["ws"], what="--ws")
+    if osc_in:
+        result.osc_in = parse_host_port(osc_in, default_port=DEFAULT_PORTS["osc_in"], what="--osc-in")
+    result.token = token or result.token
+    for key, value in (limits or {}).items():
+        if value is None:
+            continue
+        if not value > 0:
+            raise ConfigError(f"--{key.replace('_', '-')} must be positive, got {value!r}")
+        result.limits[key] = value
+    if default_ws and result.ws is None and not stdin and result.osc_in is None:
+        result.ws = ("127.0.0.1", DEFAULT_PORTS["ws"])  # a server needs some input
+    first.outputs.extend(
+        outputs_from_flags(vmc=vmc, vrchat=vrchat, livelink=livelink, vmc_bundled=vmc_bundled,
+                           vrchat_prefix=vrchat_prefix)
     )
+    if result.ws is not None and config is None and not any(o.type == "ws" for o in first.outputs):
+        first.outputs.append(OutputConfig("ws"))
+    return result

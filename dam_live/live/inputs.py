@@ -1,9 +1,11 @@
 """Inbound transports of ``dam-live serve`` besides WebSocket: stdin and OSC.
 
 Each source has ``async start(handler)`` and ``async stop()``; *handler* is
-``handler(message, client) -> list[str]`` (``LiveServer.handle``), taking a
-JSON text or an already parsed message and returning the replies. Sources
-only move bytes: parsing and all checks happen in the runner.
+``handler(message, client) -> list[str]``
+(:meth:`dam_live.live.server.LiveServer.handle`), taking a JSON text or an
+already parsed message and returning the replies. Sources only move bytes:
+parsing and all checks happen in the runner (OSC datagrams are decoded
+here, with the pure :mod:`dam_live.wire.osc`).
 
 :class:`StdinSource`
     JSON Lines from a byte stream (stdin by default), read by a thread and
@@ -30,6 +32,7 @@ from collections import Counter
 from typing import IO, Any, Callable
 
 from ..wire.messages import DEFAULT_MAX_MESSAGE_BYTES, error_code, message_from_osc
+from ..wire.osc import decode_packet
 
 __all__ = ["StdinSource", "OscInSource"]
 
@@ -209,8 +212,6 @@ class OscInSource:
             logger.warning("OSC input: %s (%s); further %s errors are only counted", detail, code, code)
 
     def _received(self, data: bytes, addr: Any, handler: Handler) -> None:
-        from ..wire.osc import decode_packet
-
         self.datagrams += 1
         client = f"osc:{addr[0]}:{addr[1]}" if isinstance(addr, tuple) else "osc"
         try:

@@ -1,24 +1,27 @@
-"""The live runner: phoneme messages in, one frame per stream per tick out.
+"""The runner core (sans-I/O): phoneme messages in, payloads to send out.
 
-Two layers, as in the rest of dam_live:
+:class:`LiveRunner` holds the named streams (avatars), one
+:class:`~dam_live.stream.StreamBank` per model, the retargeting, the
+per-stream utterance clock and sync offset, and the input limits. It never
+reads a clock, sleeps or touches a socket:
 
-:class:`LiveRunner` (sans-I/O)
-    Holds the named streams (avatars), one :class:`~dam_live.stream.StreamBank`
-    per model, the retargeting, the per-stream utterance clock and sync
-    offset, and the input limits. It never reads a clock or touches a
-    socket: :meth:`LiveRunner.handle_text` takes a message and "now" and
-    returns reply strings; :meth:`LiveRunner.step` takes "now" and returns
-    the frames of the tick due then (or None); :meth:`LiveRunner.emit`
-    hands them to the outputs. Per tick the work is batched: one bank
-    evaluation per model, one retargeting product per rig, one JSON text
-    for all the streams of a WebSocket, one vectorised VMC encode for all
-    the streams with the same rig; only the datagrams go out one by one.
+1. :meth:`LiveRunner.handle_text` (or :meth:`~LiveRunner.handle_message`)
+   takes a message and "now" and returns the reply strings;
+2. :meth:`LiveRunner.step` takes "now" and returns the frames of the tick
+   due then (or None);
+3. :meth:`LiveRunner.emit` retargets those frames and returns what to send,
+   as ``(output, payload)`` pairs (as h11's ``send()`` returns bytes): the
+   outputs (:mod:`dam_live.live.outputs`) encode, and the driver
+   (:class:`~dam_live.live.server.LiveServer`) delivers each payload to its
+   transport. Call :meth:`~LiveRunner.emit` before stepping again.
 
-:class:`LiveServer` (asyncio)
-    Drives a runner on a :class:`~dam_live.live.clock.Clock` and owns the
-    transports: the WebSocket :class:`~dam_live.live.websocket.FrameServer`
-    (frames out, messages in), and optionally stdin and OSC input
-    (:mod:`dam_live.live.inputs`).
+Per tick the work is batched: one bank evaluation per model, one
+retargeting product per rig, one JSON text for all the streams of a
+WebSocket, one vectorised VMC encode for all the streams with the same rig.
+An output that raises is logged once per kind of failure and counted
+(``stats()["counters"]["output_errors"]``); the others still get the frame.
+The driver reports failed deliveries the same way
+(:meth:`LiveRunner.output_failed`).
 
 Time
 ----
@@ -40,8 +43,9 @@ Every inbound message is parsed by :func:`dam_live.wire.messages.parse_message`
 and checked against the stream's state; whatever is wrong is answered with
 an error message (or, over UDP, counted and logged) and the runner carries
 on. Limits (keyword arguments): message size, events per message, events
-per second per client (token bucket), how far ahead of now events may be.
-Nothing a client sends can raise out of :meth:`LiveRunner.handle_text`.
+per second per client (a :class:`~dam_live.live.ratelimit.TokenBucket`),
+how far ahead of now events may be. Nothing a client sends can raise out
+of :meth:`LiveRunner.handle_text`.
 """
 
 from __future__ import annotations
@@ -49,10 +53,9 @@ from __future__ import annotations
 import logging
 import math
 import os
-import time
-from collections import Counter, OrderedDict, deque
+from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
-from typing import Any, Iterable, NamedTuple, Protocol, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -79,7 +82,9 @@ from ..wire.messages import (
     error_reply,
     protocol_error,
 )
-from .clock import DEFAULT_FPS, Clock, FrameClock, MonotonicClock, Tick
+from .clock import DEFAULT_FPS, FrameClock, Tick
+from .outputs import Output
+from .ratelimit import TokenBucket
 
 __all__ = [
     "DEFAULT_LOOKAHEAD",
@@ -90,14 +95,7 @@ __all__ = [
     "StreamSpec",
     "StreamFrame",
     "TickFrames",
-    "Output",
-    "CollectingOutput",
-    "VmcOutput",
-    "VRChatOutput",
-    "LiveLinkOutput",
-    "WebSocketOutput",
     "LiveRunner",
-    "LiveServer",
 ]
 
 logger = logging.getLogger(__name__)
@@ -114,7 +112,6 @@ DEFAULT_MAX_AHEAD = 300.0
 #: paragraph can be sent ahead at once.
 DEFAULT_CAPACITY = 512
 _MAX_CLIENT_BUCKETS = 1024
-_RATE_ERROR_INTERVAL = 1.0
 _ORDER_TOLERANCE = 1e-3
 
 
@@ -133,7 +130,7 @@ class StreamSpec:
     target_prefix : str, default ""
         Prepended to target names (e.g. "viseme_").
     outputs : list of Output
-        Where this stream's frames go.
+        Where this stream's frames go (:mod:`dam_live.live.outputs`).
     offset : float, default 0.0
         Initial sync offset, seconds (positive delays the mouth).
     gain : float, default 1.0
@@ -178,423 +175,11 @@ class TickFrames(NamedTuple):
     frames: list[StreamFrame]
 
 
-class Output(Protocol):
-    """Where frames go. The runner calls, per stream it is attached to:
-    ``bind(stream, names)`` once, ``send(stream, t, seq, values)`` every tick
-    (values in ``names`` order, valid until the next tick), then ``flush()``
-    once per tick after all streams; ``stats()`` and ``close()`` when asked.
-
-    Optional, for speed with many streams: an output with
-    ``send_block(streams, times, seq, values)`` gets, instead of ``send``,
-    the frames of several streams at once (``values`` [shape=(len(streams),
-    len(names))], ``times`` their frame times); an output *class* with
-    ``send_group(entries, times, seq, values)`` gets the frames of all its
-    instances in a group of streams at once, ``entries`` being
-    ``(output, row, stream)`` (it must raise, if at all, before sending
-    anything: the runner then falls back to ``send`` per stream). An output
-    with ``interrupt(stream, t)`` is told of every barge-in (explicit, or a
-    new utterance over a pending one) at frame time ``t``.
-
-    ``target`` (None: the stream's retarget) names the rig mapping it wants.
-    """
-
-    kind: str
-    target: Any
-
-    def bind(self, stream: str, names: Sequence[str]) -> None: ...
-    def send(self, stream: str, t: float, seq: int, values: np.ndarray) -> None: ...
-    def flush(self) -> None: ...
-    def stats(self) -> dict: ...
-    def close(self) -> None: ...
-
-
-class _OutputBase:
-    kind = "output"
-    target: Any = None
-
-    def bind(self, stream: str, names: Sequence[str]) -> None:
-        pass
-
-    def flush(self) -> None:
-        pass
-
-    def stats(self) -> dict:
-        return {}
-
-    def close(self) -> None:
-        pass
-
-
-class CollectingOutput(_OutputBase):
-    """Keeps the last *maxlen* frames in memory: ``(stream, t, seq, {name: value})``.
-
-    For tests, the ``say`` command's progress display and benchmarks.
-    """
-
-    kind = "collect"
-
-    def __init__(self, *, target: Any = None, maxlen: int = 100_000) -> None:
-        self.target = target
-        self.frames: deque = deque(maxlen=maxlen)
-        self.names: dict[str, tuple[str, ...]] = {}
-
-    def bind(self, stream: str, names: Sequence[str]) -> None:
-        self.names[stream] = tuple(names)
-
-    def send(self, stream: str, t: float, seq: int, values: np.ndarray) -> None:
-        self.frames.append((stream, t, seq, values.copy()))
-
-    def weights(self, stream: str | None = None) -> list[dict[str, float]]:
-        """Collected frames as ``{name: value}`` dicts (of one stream)."""
-        out = []
-        for name, _, _, values in self.frames:
-            if stream is None or name == stream:
-                out.append(dict(zip(self.names[name], values.tolist())))
-        return out
-
-
-class VmcOutput(_OutputBase):
-    """VMC blend shapes over UDP (:class:`~dam_live.live.udp.VmcSender`).
-
-    Parameters
-    ----------
-    host, port : destination (default 127.0.0.1:39539)
-    bundled : bool, default True
-    target : retarget preset or mapping for this output (default: the stream's)
-    """
-
-    kind = "vmc"
-
-    def __init__(self, *, host: str = "127.0.0.1", port: int = 39539, bundled: bool = True, target: Any = None) -> None:
-        self.host, self.port, self.bundled, self.target = host, port, bundled, target
-        self._senders: dict[str, Any] = {}
-
-    def bind(self, stream: str, names: Sequence[str]) -> None:
-        from .udp import VmcSender
-
-        self._senders[stream] = VmcSender(names, host=self.host, port=self.port, bundled=self.bundled)
-
-    def send(self, stream: str, t: float, seq: int, values: np.ndarray) -> None:
-        self._senders[stream].send(values)
-
-    @classmethod
-    def send_group(cls, entries: Sequence[tuple[Any, int, str]], times: np.ndarray, seq: int, values: np.ndarray) -> None:
-        """Send the frames of many streams (any VmcOutput objects): one
-        vectorised encode (:meth:`~dam_live.wire.vmc.VmcBlendEncoder.encode_block`)
-        per rig and mode, then each stream's datagrams to its own socket.
-        Raises (bad values) before anything is sent."""
-        from ..wire.vmc import shared_encoder
-
-        senders = [output._senders[stream] for output, _, stream in entries]
-        plans: dict[tuple, list[int]] = {}
-        for k, sender in enumerate(senders):
-            encoder = sender.encoder
-            plans.setdefault((encoder.names, encoder.bundled, encoder.max_datagram), []).append(k)
-        encoded = []
-        for (names, bundled, max_datagram), rows in plans.items():
-            block = values if len(rows) == len(senders) else values[rows]
-            frames = shared_encoder(names, bundled=bundled, max_datagram=max_datagram).encode_block(block)
-            encoded.append((rows, frames))
-        for rows, frames in encoded:
-            for k, datagrams in zip(rows, frames):
-                senders[k].udp.send_frame(datagrams)
-
-    def stats(self) -> dict:
-        return _sum_stats(s.stats() for s in self._senders.values())
-
-    def close(self) -> None:
-        for sender in self._senders.values():
-            sender.close()
-
-
-class VRChatOutput(_OutputBase):
-    """VRChat avatar parameters over OSC/UDP (default preset ``vrchat``, prefix ``FT/v2/``)."""
-
-    kind = "vrchat"
-
-    def __init__(self, *, host: str = "127.0.0.1", port: int = 9000, prefix: str = "FT/v2/", target: Any = "vrchat") -> None:
-        self.host, self.port, self.prefix, self.target = host, port, prefix, target
-        self._senders: dict[str, Any] = {}
-
-    def bind(self, stream: str, names: Sequence[str]) -> None:
-        from .udp import VRChatSender
-
-        self._senders[stream] = VRChatSender(names, host=self.host, port=self.port, prefix=self.prefix)
-
-    def send(self, stream: str, t: float, seq: int, values: np.ndarray) -> None:
-        self._senders[stream].send(values)
-
-    def stats(self) -> dict:
-        return _sum_stats(s.stats() for s in self._senders.values())
-
-    def close(self) -> None:
-        for sender in self._senders.values():
-            sender.close()
-
-
-class LiveLinkOutput(_OutputBase):
-    """Unreal Live Link Face packets over UDP (always the 52 ARKit shapes).
-
-    The subject name is the stream name unless *subject* is given.
-    """
-
-    kind = "livelink"
-    target = "arkit"
-
-    def __init__(self, *, host: str = "127.0.0.1", port: int = 11111, subject: str | None = None, fps: int = 60) -> None:
-        self.host, self.port, self.subject, self.fps = host, port, subject, int(round(fps))
-        self._senders: dict[str, Any] = {}
-
-    def bind(self, stream: str, names: Sequence[str]) -> None:
-        from ..retarget import ARKIT_NAMES
-        from .udp import LiveLinkSender
-
-        if tuple(names) != ARKIT_NAMES:
-            raise ConfigError("Live Link output needs the 52 ARKit names in order (retarget 'arkit')")
-        self._senders[stream] = LiveLinkSender(
-            host=self.host, port=self.port, subject=self.subject or stream, fps=self.fps
-        )
-
-    def send(self, stream: str, t: float, seq: int, values: np.ndarray) -> None:
-        self._senders[stream].send(values, t=max(t, 0.0))
-
-    def stats(self) -> dict:
-        return _sum_stats(s.stats() for s in self._senders.values())
-
-    def close(self) -> None:
-        for sender in self._senders.values():
-            sender.close()
-
-
-class WebSocketOutput(_OutputBase):
-    """Frames (and speech audio) to a :class:`~dam_live.live.websocket.FrameServer`.
-
-    With one stream, each tick publishes one ``frame`` message (JSON) or
-    binary frame, and the server's channels message names the binary
-    values. With several streams on one server, each tick publishes one
-    ``frames`` message holding every stream's frame, in stream order: the
-    server keeps only the latest frame message per client, so per-stream
-    messages would overwrite each other. Binary frames carry no stream name
-    and are then not sent.
-
-    The runner hands over whole retargeted blocks (:meth:`send_block`); the
-    JSON text comes from one :class:`~dam_live.wire.frames.JsonFrameEncoder`
-    for all streams, so a tick costs a few array operations and one
-    ``str.join`` whatever the stream count.
-
-    :meth:`send_audio` broadcasts ``audio`` messages; :meth:`interrupt` (the
-    runner calls it on a barge-in) broadcasts ``audio_stop`` once the
-    stream's frames reach the interrupt time, and before any later audio
-    of that stream.
-
-    The server is attached with :meth:`attach` (it is created by the
-    asyncio driver); until then frames and audio are dropped.
-    """
-
-    kind = "ws"
-
-    def __init__(self, *, target: Any = None, server: Any = None) -> None:
-        self.target = target
-        self.server = server
-        self._names: dict[str, tuple[str, ...]] = {}
-        self._encoder: Any = None  # JsonFrameEncoder of every bound stream; built on first use
-        self._subset_encoders: OrderedDict[tuple[int, ...], Any] = OrderedDict()
-        self._layout()
-        self._stops: dict[str, float] = {}
-        self.published = 0
-        self.audio_messages = 0
-        self.audio_stops = 0
-        self._warned_binary = False
-
-    def _layout(self) -> None:
-        self._index = {name: i for i, name in enumerate(self._names)}
-        sizes = [len(names) for names in self._names.values()]
-        self._offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.intp)
-        self._values = np.zeros(int(self._offsets[-1]))
-        self._times = np.zeros(len(self._names))
-        self._fresh = np.zeros(len(self._names), dtype=bool)
-        self._seq = 0
-        self._blocks: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray]] = {}
-        self._encoder = None
-        self._subset_encoders.clear()
-
-    def attach(self, server: Any) -> None:
-        self.server = server
-        self._announce()
-
-    def bind(self, stream: str, names: Sequence[str]) -> None:
-        self._names[stream] = tuple(names)
-        self._layout()
-        self._announce()
-
-    def _announce(self) -> None:
-        if self.server is not None and len(self._names) == 1:
-            from ..wire.frames import encode_channels_message
-
-            (stream, names), = self._names.items()
-            self.server.set_channels_message(encode_channels_message(names, stream=stream))
-
-    def send(self, stream: str, t: float, seq: int, values: np.ndarray) -> None:
-        i = self._index[stream]
-        self._values[self._offsets[i] : self._offsets[i + 1]] = values
-        self._times[i] = t
-        self._fresh[i] = True
-        self._seq = seq
-
-    def send_block(self, streams: Sequence[str], times: np.ndarray, seq: int, values: np.ndarray) -> None:
-        """One tick of several streams: *values* [shape=(len(streams), n_names)]
-        in *streams* order, *times* [shape=(len(streams),)] their frame times."""
-        key = tuple(streams)
-        layout = self._blocks.get(key)
-        if layout is None:
-            rows = np.array([self._index[s] for s in key], dtype=np.intp)
-            width = {len(self._names[s]) for s in key}
-            if len(width) != 1:
-                raise ConfigError("send_block needs streams with the same number of names")
-            layout = (rows, self._offsets[rows][:, None] + np.arange(width.pop(), dtype=np.intp))
-            self._blocks[key] = layout
-        rows, flat = layout
-        self._values[flat] = values
-        self._times[rows] = times
-        self._fresh[rows] = True
-        self._seq = seq
-
-    def send_audio(self, stream: str, samples: np.ndarray, *, t: float, rate: int, encoding: str = "pcm_s16le") -> int:
-        """Broadcast a sound as ``audio`` messages (chunks of
-        :data:`~dam_live.wire.frames.DEFAULT_AUDIO_CHUNK_BYTES`).
-
-        Parameters
-        ----------
-        stream : str
-        samples : np.ndarray [shape=(N,) or (N, channels)]
-            int16 scale or floats in [-1, 1].
-        t : float
-            Frame time (stream clock, seconds) at which the first sample
-            must be heard: for speech whose phonemes were sent relative to
-            an utterance start, that start.
-        rate : int
-            Hz.
-
-        Returns
-        -------
-        int
-            Messages broadcast (0 without a server).
-
-        Raises
-        ------
-        ProtocolError
-            Bad samples or format (see :func:`~dam_live.wire.frames.encode_audio_message`).
-        """
-        from ..wire.frames import encode_audio_messages
-
-        messages = encode_audio_messages(samples, stream=stream, t=t, rate=rate, encoding=encoding)
-        if self.server is None:
-            return 0
-        if stream in self._stops:  # the stop of earlier audio must not cut this one
-            del self._stops[stream]
-            self._broadcast_stop(stream)
-        for message in messages:
-            self.server.broadcast_message(message)
-        self.audio_messages += len(messages)
-        return len(messages)
-
-    def interrupt(self, stream: str, t: float) -> None:
-        """A barge-in on *stream* at frame time *t*: ``audio_stop`` follows."""
-        if stream in self._index:
-            self._stops[stream] = min(t, self._stops.get(stream, math.inf))
-
-    def _broadcast_stop(self, stream: str) -> None:
-        from ..wire.frames import encode_audio_stop
-
-        if self.server is not None:
-            self.server.broadcast_message(encode_audio_stop(stream=stream))
-            self.audio_stops += 1
-
-    def _encoder_for(self, fresh: np.ndarray) -> Any:
-        from ..wire.frames import JsonFrameEncoder
-
-        several = len(self._names) > 1
-        if fresh.all():
-            if self._encoder is None:
-                self._encoder = JsonFrameEncoder(list(self._names.items()), frames_message=several)
-            return self._encoder, None
-        # Some streams sent nothing this tick (an output error upstream): rare.
-        rows = tuple(np.flatnonzero(fresh).tolist())
-        encoder = self._subset_encoders.get(rows)
-        if encoder is None:
-            items = list(self._names.items())
-            encoder = JsonFrameEncoder([items[i] for i in rows], frames_message=several)
-            self._subset_encoders[rows] = encoder
-            if len(self._subset_encoders) > 8:
-                self._subset_encoders.popitem(last=False)
-        flat = np.concatenate([np.arange(self._offsets[i], self._offsets[i + 1]) for i in rows]).astype(np.intp)
-        return encoder, (np.array(rows, dtype=np.intp), flat)
-
-    def flush(self) -> None:
-        fresh = self._fresh
-        if not fresh.any():
-            return
-        server = self.server
-        try:
-            if server is None:
-                return
-            if self._stops:
-                for stream, at in list(self._stops.items()):
-                    i = self._index[stream]
-                    if fresh[i] and self._times[i] >= at - 1e-9:
-                        del self._stops[stream]
-                        self._broadcast_stop(stream)
-            formats = server.formats_in_use()
-            if not formats:
-                return
-            from ..wire.frames import encode_binary_frame
-
-            json_text = binary = None
-            if "json" in formats:
-                encoder, subset = self._encoder_for(fresh)
-                if subset is None:
-                    json_text = encoder.encode(self._values, times=self._times, seq=self._seq)
-                else:
-                    rows, flat = subset
-                    json_text = encoder.encode(self._values[flat], times=self._times[rows], seq=self._seq)
-            if "binary" in formats:
-                if len(self._names) == 1:
-                    binary = encode_binary_frame(self._values, t=float(self._times[0]), seq=self._seq)
-                elif not self._warned_binary:
-                    self._warned_binary = True
-                    logger.warning("binary WebSocket frames are only sent when one stream uses the server")
-            server.publish(json_text=json_text, binary=binary)
-            self.published += 1
-        finally:
-            fresh[:] = False
-
-    def stats(self) -> dict:
-        out = dict(self.server.stats()) if self.server is not None else {}
-        out["published"] = self.published
-        out["audio_messages"] = self.audio_messages
-        out["audio_stops"] = self.audio_stops
-        return out
-
-
-def _sum_stats(items: Iterable[dict]) -> dict:
-    total: Counter = Counter()
-    for item in items:
-        total.update(item)
-    return dict(total)
+def _no_transport(output: Any) -> dict:
+    return {}
 
 
 # -- the sans-I/O core -------------------------------------------------------------
-class _Bucket:
-    """Token bucket: *rate* events per second, *burst* at once."""
-
-    __slots__ = ("tokens", "stamp", "error_at")
-
-    def __init__(self, burst: float, now: float) -> None:
-        self.tokens = burst
-        self.stamp = now
-        self.error_at = -math.inf
-
-
 class _Target:
     """One retargeting of one stream: a retargeter and the outputs using it."""
 
@@ -632,7 +217,7 @@ class _Stream:
 
 
 class LiveRunner:
-    """Sans-I/O live core: messages and "now" in, frames and replies out.
+    """Sans-I/O live core: messages and "now" in, replies and payloads out.
 
     Parameters
     ----------
@@ -663,6 +248,14 @@ class LiveRunner:
     ------
     ConfigError
         For a bad stream list or setting.
+
+    Attributes
+    ----------
+    transport_stats : callable
+        ``transport_stats(output) -> dict``: the counters of the transports
+        that output's payloads go through, merged into ``stats()["outputs"]``.
+        The driver sets it (:class:`~dam_live.live.server.LiveServer`); by
+        default there are none.
     """
 
     def __init__(
@@ -704,7 +297,8 @@ class LiveRunner:
         self.events_per_second = float(events_per_second)
         self.event_burst = float(event_burst)
         self.max_ahead = float(max_ahead)
-        self._buckets: OrderedDict[Any, _Bucket] = OrderedDict()
+        self._buckets: OrderedDict[Any, TokenBucket] = OrderedDict()
+        self.transport_stats: Callable[[Any], dict] = _no_transport
         self.counters: Counter[str] = Counter()
         self.errors: Counter[str] = Counter()
         self._warned_codes: set[str] = set()
@@ -849,13 +443,21 @@ class LiveRunner:
                 frames[i] = StreamFrame(name, t, tick.index, row)
         return TickFrames(tick, stream_time, frames)
 
-    def emit(self, result: TickFrames) -> None:
-        """Retarget the frames of a tick and hand them to the outputs.
+    def emit(self, result: TickFrames) -> list[tuple[Output, Any]]:
+        """Retarget the frames of a tick and return what the outputs make of them.
 
-        An output that fails is logged (once per kind of failure) and
-        counted in ``stats()["output_errors"]``; the others still get the frame.
+        Returns
+        -------
+        list of (output, payload)
+            In order; the driver delivers each payload to that output's
+            transport (see :mod:`dam_live.live.outputs`). Nothing is sent here.
+
+        An output that raises is logged (once per kind of failure) and
+        counted in ``stats()["counters"]["output_errors"]``; the others
+        still get the frame.
         """
         seq = result.tick.index
+        pairs: list[tuple[Output, Any]] = []
         for group in self._groups:
             block = self._blocks[group.bank]
             if block is None:
@@ -871,39 +473,58 @@ class LiveRunner:
                     else:
                         output.send_block(names, times[positions], seq, values[positions])
                 except Exception as error:  # an output bug must not stop the others
-                    self._output_failed(output, error)
+                    self.output_failed(output, error)
             for kind, entries, positions in group.classes:
                 try:
                     if positions is None:
-                        kind.send_group(entries, times, seq, values)
+                        pairs.extend(kind.send_group(entries, times, seq, values))
                     else:
-                        kind.send_group(entries, times[positions], seq, values[positions])
+                        pairs.extend(kind.send_group(entries, times[positions], seq, values[positions]))
                 except Exception:
-                    # Nothing was sent: now stream by stream, so one bad
+                    # Nothing was returned: now stream by stream, so one bad
                     # output or frame does not silence the others.
-                    self._send_each(entries, times, seq, values)
+                    self._send_each(entries, times, seq, values, pairs)
             if group.sends:
-                self._send_each([(output, j, name) for j, name, output in group.sends], times, seq, values)
+                self._send_each([(output, j, name) for j, name, output in group.sends], times, seq, values, pairs)
         for output in self._all_outputs:
             try:
-                output.flush()
+                payloads = output.flush()
             except Exception as error:
-                self._output_failed(output, error)
+                self.output_failed(output, error)
+                continue
+            for payload in payloads:
+                pairs.append((output, payload))
+        return pairs
 
-    def _send_each(self, entries: Sequence[tuple[Any, int, str]], times: np.ndarray, seq: int, values: np.ndarray) -> None:
+    def _send_each(
+        self,
+        entries: Sequence[tuple[Any, int, str]],
+        times: np.ndarray,
+        seq: int,
+        values: np.ndarray,
+        pairs: list,
+    ) -> None:
         time_list = times.tolist()
         for output, j, name in entries:
             try:
-                output.send(name, time_list[j], seq, values[j])
+                payload = output.send(name, time_list[j], seq, values[j])
             except Exception as error:  # an output bug must not stop the others
-                self._output_failed(output, error)
+                self.output_failed(output, error)
+                continue
+            if payload is not None:
+                pairs.append((output, payload))
 
-    def _output_failed(self, output: Any, error: Exception) -> None:
+    def output_failed(self, output: Any, error: BaseException) -> None:
+        """Count a failure of *output* (encoding here, or a delivery the
+        driver reports) in ``stats()["counters"]["output_errors"]``; logged
+        once per output kind and exception type."""
         self.counters["output_errors"] += 1
         key = f"output:{getattr(output, 'kind', '?')}:{type(error).__name__}"
         if key not in self._warned_codes:
             self._warned_codes.add(key)
-            logger.exception("%s output failed (further failures are only counted)", getattr(output, "kind", "?"))
+            logger.error(
+                "%s output failed (further failures are only counted)", getattr(output, "kind", "?"), exc_info=error
+            )
 
     def rest_frame(self, stream: str | None = None) -> np.ndarray:
         """The model's rest pose [shape=(C,)] for *stream*."""
@@ -923,7 +544,9 @@ class LiveRunner:
                 data, max_bytes=self.max_message_bytes, max_events=self.max_events
             )
         except Exception as error:
-            return self._error(error, client, wire_messages.message_id_of(data, max_bytes=self.max_message_bytes))
+            return self._error(
+                error, client, wire_messages.message_id_of(data, max_bytes=self.max_message_bytes), now
+            )
         return self.handle_message(message, now=now, client=client)
 
     def handle_message(self, message: Message, *, now: float, client: Any = "local") -> list[str]:
@@ -932,9 +555,9 @@ class LiveRunner:
         try:
             return self._dispatch(message, now, client)
         except Exception as error:
-            return self._error(error, client, message_id)
+            return self._error(error, client, message_id, now)
 
-    def _error(self, error: BaseException, client: Any, message_id: Any) -> list[str]:
+    def _error(self, error: BaseException, client: Any, message_id: Any, now: float) -> list[str]:
         code = error_code(error)
         self.errors[code] += 1
         self.counters["rejected"] += 1
@@ -946,12 +569,9 @@ class LiveRunner:
                            client, code, error, code)
         if code == "rate_limited":
             bucket = self._buckets.get(client)
-            now = bucket.stamp if bucket is not None else 0.0
-            if bucket is not None and now - bucket.error_at < _RATE_ERROR_INTERVAL:
+            if bucket is not None and not bucket.should_report(now=now):
                 self.counters["dropped_silently"] += 1
                 return []
-            if bucket is not None:
-                bucket.error_at = now
         return [error_reply(error, id=message_id)]
 
     def _stream(self, name: str | None) -> _Stream:
@@ -967,19 +587,16 @@ class LiveRunner:
     def _take_events(self, client: Any, count: int, now: float) -> None:
         bucket = self._buckets.get(client)
         if bucket is None:
-            bucket = self._buckets[client] = _Bucket(self.event_burst, now)
+            bucket = self._buckets[client] = TokenBucket(rate=self.events_per_second, burst=self.event_burst, now=now)
             if len(self._buckets) > _MAX_CLIENT_BUCKETS:
                 self._buckets.popitem(last=False)
         else:
             self._buckets.move_to_end(client)
-            bucket.tokens = min(self.event_burst, bucket.tokens + (now - bucket.stamp) * self.events_per_second)
-            bucket.stamp = max(bucket.stamp, now)
-        if bucket.tokens < count:
+        if not bucket.take(count, now=now):
             raise protocol_error(
                 "rate_limited",
                 f"more than {self.events_per_second:g} phoneme events/s (burst {self.event_burst:g}); message dropped",
             )
-        bucket.tokens -= count
 
     def _dispatch(self, message: Message, now: float, client: Any) -> list[str]:
         s_now = self.stream_time(now)
@@ -1046,7 +663,7 @@ class LiveRunner:
                     try:
                         hook(stream.name, t)
                     except Exception as error:
-                        self._output_failed(output, error)
+                        self.output_failed(output, error)
 
     def _check_ahead(self, t: float, s_now: float, what: str) -> None:
         if t > s_now + self.max_ahead:
@@ -1099,9 +716,15 @@ class LiveRunner:
                            dropped=dropped or None, late=late or None, t=s_now)]
 
     # -- introspection ------------------------------------------------------------
+    @property
+    def specs(self) -> list[StreamSpec]:
+        """The stream specs, in stream order."""
+        return [s.spec for s in self.streams]
+
     def stats(self) -> dict[str, Any]:
         """Counters: clock (ticks, skipped, late), messages, errors by code,
-        per-stream evaluator counters and output counters."""
+        per-stream evaluator counters, and per output its own counters and
+        those of its transports (:attr:`transport_stats`)."""
         return {
             "clock": self.clock.stats(),
             "counters": dict(self.counters),
@@ -1110,16 +733,10 @@ class LiveRunner:
                 s.name: {**s.evaluator.stats, "active": s.evaluator.active, "offset": s.offset}
                 for s in self.streams
             },
-            "outputs": [{"kind": getattr(o, "kind", "?"), **o.stats()} for o in self.outputs()],
+            "outputs": [
+                {"kind": getattr(o, "kind", "?"), **self.transport_stats(o), **o.stats()} for o in self.outputs()
+            ],
         }
-
-    def close(self) -> None:
-        """Close every output."""
-        for output in self.outputs():
-            try:
-                output.close()
-            except Exception:
-                logger.exception("closing %s output failed", getattr(output, "kind", "?"))
 
 
 def _jsonable(value: Any) -> Any:
@@ -1134,130 +751,3 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-# -- the asyncio driver --------------------------------------------------------------
-class LiveServer:
-    """Runs a :class:`LiveRunner` in real time and owns its transports.
-
-    Parameters
-    ----------
-    runner : LiveRunner
-    clock : Clock, default MonotonicClock()
-        Must be the clock whose time ``runner.t0`` was taken from.
-    ws : FrameServer, optional
-        WebSocket server; its ``on_message`` hook is set to the runner, and
-        every :class:`WebSocketOutput` of the runner is attached to it.
-    sources : list, optional
-        Input sources from :mod:`dam_live.live.inputs` (stdin, OSC); each
-        has ``async start(handler)`` and ``async stop()``.
-    on_tick : callable, optional
-        ``on_tick(result: TickFrames)`` after each emitted tick (progress
-        display, tests).
-
-    Call order: ``await server.start()``, then ``await server.run(...)``
-    (returns when stopped), or use ``async with`` around ``run``.
-    """
-
-    def __init__(
-        self,
-        runner: LiveRunner,
-        *,
-        clock: Clock | None = None,
-        ws: Any = None,
-        sources: Sequence[Any] = (),
-        on_tick: Any = None,
-    ) -> None:
-        self.runner = runner
-        self.clock = clock if clock is not None else MonotonicClock()
-        self.ws = ws
-        self.sources = list(sources)
-        self.on_tick = on_tick
-        self._stopping = False
-        self._wake: Any = None
-        #: Seconds of work (step, emit, on_tick) of the latest ticks: wall
-        #: clock, and CPU time of the loop's thread (what other processes
-        #: on the machine cannot inflate).
-        self.tick_seconds: deque = deque(maxlen=4096)
-        self.tick_cpu_seconds: deque = deque(maxlen=4096)
-
-    def handle(self, data: str | bytes | Message, client: Any = "local") -> list[str]:
-        """Inbound hook for every transport: a message in, replies out."""
-        now = self.clock.now()
-        if isinstance(data, (str, bytes, bytearray, memoryview)):
-            return self.runner.handle_text(data, now=now, client=client)
-        return self.runner.handle_message(data, now=now, client=client)
-
-    async def start(self) -> None:
-        """Start the WebSocket server and the sources (sockets open here)."""
-        from .. import kernels
-
-        kernels.warm_up()  # compile before the first tick, not during it
-        if self.ws is not None:
-            self.ws.on_message = lambda client_id, text: self.handle(text, f"ws:{client_id}")
-            await self.ws.start()
-            for output in self.runner.outputs():
-                if isinstance(output, WebSocketOutput):
-                    output.attach(self.ws)
-        for source in self.sources:
-            await source.start(self.handle)
-
-    def stop(self) -> None:
-        """Ask :meth:`run` to return after the current tick (safe from signal handlers)."""
-        self._stopping = True
-        if self._wake is not None:
-            self._wake.set()
-
-    async def run(self, *, duration: float | None = None, until: Any = None) -> None:
-        """Tick until :meth:`stop`, *duration* seconds of clock time, or
-        ``until()`` returns True (checked every tick)."""
-        import asyncio
-
-        self._wake = asyncio.Event()
-        end = None if duration is None else self.clock.now() + duration
-        runner = self.runner
-        try:
-            while not self._stopping:
-                now = self.clock.now()
-                if end is not None and now >= end:
-                    break
-                started = time.perf_counter()
-                cpu_started = time.thread_time()
-                result = runner.step(now)
-                if result is not None:
-                    runner.emit(result)
-                    if self.on_tick is not None:
-                        try:
-                            self.on_tick(result)
-                        except Exception:
-                            logger.exception("on_tick callback failed")
-                    self.tick_seconds.append(time.perf_counter() - started)
-                    self.tick_cpu_seconds.append(time.thread_time() - cpu_started)
-                    if until is not None and until():
-                        break
-                deadline = runner.next_due()
-                if end is not None:
-                    deadline = min(deadline, end)
-                sleeper = asyncio.ensure_future(self.clock.sleep_until(deadline))
-                waker = asyncio.ensure_future(self._wake.wait())
-                await asyncio.wait({sleeper, waker}, return_when=asyncio.FIRST_COMPLETED)
-                for task in (sleeper, waker):
-                    task.cancel()
-        finally:
-            self._wake = None
-
-    async def close(self) -> None:
-        """Stop sources, the WebSocket server and the outputs."""
-        for source in self.sources:
-            try:
-                await source.stop()
-            except Exception:
-                logger.exception("stopping a source failed")
-        if self.ws is not None:
-            await self.ws.stop()
-        self.runner.close()
-
-    async def __aenter__(self) -> "LiveServer":
-        await self.start()
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.close()

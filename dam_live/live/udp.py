@@ -1,22 +1,17 @@
-"""UDP transports: move already encoded datagrams, nothing else.
+"""The UDP transport: moves already encoded datagrams, nothing else.
 
 :class:`UdpSender` owns one non-blocking, connected UDP socket. A send error
 (``ECONNREFUSED`` when nobody listens, ``ENOBUFS``/``EAGAIN`` when the
 socket buffer is full, an unreachable network) never raises: it is counted
 in :attr:`UdpSender.errors` and logged once per errno. An optional *rate*
 limit skips whole frames that come sooner than ``1 / rate`` seconds after
-the previous one (counted in :attr:`UdpSender.skipped`).
+the previous one (counted in :attr:`UdpSender.skipped`), on an injected
+:class:`~dam_live.live.clock.Clock`.
 
-The protocol adapters pair a pure encoder from :mod:`dam_live.wire` with a
-sender:
-
-- :class:`VmcSender` -- VMC ``/VMC/Ext/Blend/Val`` + ``Apply`` bundles.
-- :class:`VRChatSender` -- ``/avatar/parameters/<prefix><name>`` floats.
-- :class:`LiveLinkSender` -- Live Link Face packets.
-
-Adapters raise :class:`~dam_live.errors.ProtocolError` only for bad values
-(wrong length, non-finite), which the :class:`~dam_live.retarget.Retargeter`
-output never has; network trouble is only counted.
+The datagrams come from the outputs of :mod:`dam_live.live.outputs` (VMC,
+VRChat, Live Link), which encode with the pure codecs of
+:mod:`dam_live.wire`; the driver (:class:`~dam_live.live.server.LiveServer`)
+keeps one sender per output and stream and hands each sender its frames.
 """
 
 from __future__ import annotations
@@ -24,28 +19,16 @@ from __future__ import annotations
 import errno
 import logging
 import socket
-import time
 from collections import Counter
-from typing import Callable, Sequence
-
-import numpy as np
+from typing import Sequence
 
 from ..errors import ConfigError
-from ..wire.livelink import (
-    DEFAULT_DEVICE_ID,
-    DEFAULT_FPS,
-    DEFAULT_SUBJECT,
-    LIVELINK_PORT,
-    LiveLinkEncoder,
-)
-from ..wire.vmc import DEFAULT_MAX_DATAGRAM, MARIONETTE_PORT, VmcBlendEncoder
-from ..wire.vrchat import DEFAULT_PARAMETER_PREFIX, VRCHAT_RECEIVE_PORT, VRChatParameterEncoder
+from .clock import Clock, MonotonicClock
 
-__all__ = ["UdpSender", "VmcSender", "VRChatSender", "LiveLinkSender"]
+__all__ = ["UdpSender"]
 
 logger = logging.getLogger(__name__)
 
-Clock = Callable[[], float]
 # A frame arriving this fraction of a period early still counts as on time,
 # so 60 fps input limited to 30 Hz sends every second frame despite jitter.
 _RATE_TOLERANCE = 0.1
@@ -64,8 +47,8 @@ class UdpSender:
         Maximum frames per second; frames sent through :meth:`send_frame`
         sooner than ``1 / rate`` after the previous one are skipped. None
         (default) sends every frame.
-    clock : callable, default time.monotonic
-        Seconds; injected for tests of the rate limit.
+    clock : Clock, default MonotonicClock()
+        For the rate limit (a ManualClock in tests).
     name : str, default "udp"
         Used in log messages.
 
@@ -93,7 +76,7 @@ class UdpSender:
         port: int,
         host: str = "127.0.0.1",
         rate: float | None = None,
-        clock: Clock = time.monotonic,
+        clock: Clock | None = None,
         name: str = "udp",
     ) -> None:
         if isinstance(port, bool) or not isinstance(port, int) or not 0 < port < 65536:
@@ -105,7 +88,7 @@ class UdpSender:
         self.port = port
         self.rate = None if rate is None else float(rate)
         self._period = 0.0 if rate is None else 1.0 / float(rate)
-        self._clock = clock
+        self._clock = clock if clock is not None else MonotonicClock()
         self._next_due: float | None = None
         try:
             infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
@@ -133,7 +116,7 @@ class UdpSender:
     def _due(self) -> bool:
         if self._period == 0.0:
             return True
-        now = self._clock()
+        now = self._clock.now()
         if self._next_due is None or now >= self._next_due - _RATE_TOLERANCE * self._period:
             # Keep the long-run rate exact; after a gap, restart from now.
             base = self._next_due if self._next_due is not None else now
@@ -220,135 +203,3 @@ class UdpSender:
 
     def __repr__(self) -> str:
         return f"UdpSender({self.name!r}, {self.host}:{self.port}, rate={self.rate})"
-
-
-class _Adapter:
-    udp: UdpSender
-
-    def stats(self) -> dict[str, int]:
-        """The sender's counters (see :meth:`UdpSender.stats`)."""
-        return self.udp.stats()
-
-    def close(self) -> None:
-        self.udp.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-class _ListAdapter(_Adapter):
-    encoder: VmcBlendEncoder | VRChatParameterEncoder
-
-    def send(self, values: np.ndarray | Sequence[float]) -> bool:
-        """Encode and send one frame; False if skipped or a datagram failed."""
-        return self.udp.send_frame(self.encoder.encode(values))
-
-
-class VmcSender(_ListAdapter):
-    """Sends VMC blend-shape frames.
-
-    Parameters
-    ----------
-    names : sequence of str
-        Blend-shape names (``Retargeter.targets``), in value order.
-    host : str, default "127.0.0.1"
-    port : int, default 39539
-        39539 for a Marionette (the renderer), 39540 for a Performer such as
-        VSeeFace's VMC receiver.
-    bundled : bool, default True
-        False sends one datagram per message (VNyan's "don't bundle").
-    max_datagram : int, default 1472
-    rate : float, optional
-        Maximum frames per second (the VMC "rate" option).
-    clock : callable, default time.monotonic
-    """
-
-    def __init__(
-        self,
-        names: Sequence[str],
-        *,
-        host: str = "127.0.0.1",
-        port: int = MARIONETTE_PORT,
-        bundled: bool = True,
-        max_datagram: int = DEFAULT_MAX_DATAGRAM,
-        rate: float | None = None,
-        clock: Clock = time.monotonic,
-    ) -> None:
-        self.encoder = VmcBlendEncoder(names, bundled=bundled, max_datagram=max_datagram)
-        self.udp = UdpSender(host=host, port=port, rate=rate, clock=clock, name="vmc")
-
-
-class VRChatSender(_ListAdapter):
-    """Sends VRChat float avatar parameters, one message each.
-
-    Parameters
-    ----------
-    names : sequence of str
-        Parameter names without prefix (``Retargeter.targets``).
-    host : str, default "127.0.0.1"
-    port : int, default 9000
-    prefix : str, default "FT/v2/"
-    rate : float, optional
-        Maximum frames per second.
-    clock : callable, default time.monotonic
-    """
-
-    def __init__(
-        self,
-        names: Sequence[str],
-        *,
-        host: str = "127.0.0.1",
-        port: int = VRCHAT_RECEIVE_PORT,
-        prefix: str = DEFAULT_PARAMETER_PREFIX,
-        rate: float | None = None,
-        clock: Clock = time.monotonic,
-    ) -> None:
-        self.encoder = VRChatParameterEncoder(names, prefix=prefix)
-        self.udp = UdpSender(host=host, port=port, rate=rate, clock=clock, name="vrchat")
-
-
-class LiveLinkSender(_Adapter):
-    """Sends Live Link Face packets.
-
-    Parameters
-    ----------
-    host : str, default "127.0.0.1"
-    port : int, default 11111
-    device_id, subject : str, default "dam_live"
-    fps : int, default 60
-        Written in the packet's frame rate and used for frame numbers.
-    rate : float, optional
-        Maximum frames per second.
-    clock : callable, default time.monotonic
-    """
-
-    def __init__(
-        self,
-        *,
-        host: str = "127.0.0.1",
-        port: int = LIVELINK_PORT,
-        device_id: str = DEFAULT_DEVICE_ID,
-        subject: str = DEFAULT_SUBJECT,
-        fps: int = DEFAULT_FPS,
-        rate: float | None = None,
-        clock: Clock = time.monotonic,
-    ) -> None:
-        self.encoder = LiveLinkEncoder(device_id=device_id, subject=subject, fps=fps)
-        self.udp = UdpSender(host=host, port=port, rate=rate, clock=clock, name="livelink")
-
-    def send(
-        self,
-        values: np.ndarray | Sequence[float],
-        *,
-        t: float | None = None,
-        frame_number: int | None = None,
-    ) -> bool:
-        """Send one frame of the 52 ARKit values (ARKIT_NAMES order).
-
-        *t* (seconds) sets the frame number and sub-frame; else
-        *frame_number* is used.
-        """
-        return self.udp.send_frame([self.encoder.encode(values, t=t, frame_number=frame_number)])

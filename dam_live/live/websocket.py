@@ -1,9 +1,12 @@
 """WebSocket frame server (asyncio, websockets >= 13 ``websockets.asyncio``).
 
 :class:`FrameServer` broadcasts frames to any number of clients and hands
-their inbound messages to a hook supplied by the runner. It only moves
-messages: the runner encodes frames with :mod:`dam_live.wire.frames` and
-calls :meth:`FrameServer.publish`.
+their inbound messages to a hook supplied by the driver. It only moves
+messages: the outputs encode frames with :mod:`dam_live.wire.frames`, the
+driver (:class:`~dam_live.live.server.LiveServer`) calls
+:meth:`FrameServer.publish` with them, and the checks an inbound message
+gets here (size, JSON, hello) are the pure
+:func:`dam_live.wire.messages.check_transport_message`.
 
 Slow clients
     Each client has a one-frame slot and a writer task. :meth:`publish`
@@ -37,8 +40,9 @@ Inbound messages
     strings are sent back to that client. Bad JSON, non-objects, binary
     messages, messages over *max_message_size* bytes and hook exceptions are
     answered with ``{"type": "error", "code": ..., "message": ...}``;
-    messages above the per-client *inbound_rate* (token bucket) are dropped
-    and counted, with at most one ``rate_limited`` error per second;
+    messages above the per-client *inbound_rate* (a
+    :class:`~dam_live.live.ratelimit.TokenBucket`) are dropped and counted,
+    with at most one ``rate_limited`` error per second;
     messages over the hard limit (4 x *max_message_size*) make websockets
     close the connection with code 1009. Nothing a client sends stops the
     server.
@@ -58,16 +62,20 @@ from __future__ import annotations
 import asyncio
 import hmac
 import inspect
-import json
 import logging
-import time
 from collections import deque
 from http import HTTPStatus
 from typing import Any, Awaitable, Callable, Iterable
 from urllib.parse import parse_qs, urlsplit
 
-from ..errors import ConfigError
-from ..wire.frames import HELLO_TYPE, encode_error, encode_welcome
+from websockets.asyncio.server import serve
+from websockets.exceptions import ConnectionClosed
+
+from ..errors import ConfigError, ProtocolError
+from ..wire.frames import encode_error, encode_welcome
+from ..wire.messages import check_transport_message
+from .clock import Clock, MonotonicClock
+from .ratelimit import TokenBucket
 
 __all__ = [
     "DEFAULT_PORT",
@@ -87,7 +95,8 @@ CLOSE_POLICY_VIOLATION = 1008
 CLOSE_TRY_AGAIN_LATER = 1013
 #: Frames larger than this multiple of max_message_size close the connection.
 _HARD_LIMIT_FACTOR = 4
-_RATE_ERROR_INTERVAL = 1.0  # seconds between "rate_limited" replies to one client
+#: Refusals of messages that are not even read: counted as inbound_dropped.
+_UNREAD_CODES = ("binary_not_accepted", "too_large")
 
 MessageHook = Callable[[int, str], "Iterable[str] | Awaitable[Iterable[str]] | None"]
 
@@ -95,12 +104,9 @@ MessageHook = Callable[[int, str], "Iterable[str] | Awaitable[Iterable[str]] | N
 class _Client:
     """Per-connection state: the latest-frame slot and the control queue."""
 
-    __slots__ = (
-        "id", "ws", "format", "authenticated", "frame", "control", "wake",
-        "tokens", "refilled", "rate_error_at",
-    )  # fmt: skip
+    __slots__ = ("id", "ws", "format", "authenticated", "frame", "control", "wake", "bucket")
 
-    def __init__(self, client_id: int, ws: Any, fmt: str, burst: float, now: float) -> None:
+    def __init__(self, client_id: int, ws: Any, fmt: str, bucket: TokenBucket | None) -> None:
         self.id = client_id
         self.ws = ws
         self.format = fmt
@@ -108,9 +114,7 @@ class _Client:
         self.frame: str | bytes | None = None
         self.control: deque[str] = deque()
         self.wake = asyncio.Event()
-        self.tokens = burst
-        self.refilled = now
-        self.rate_error_at = -float("inf")
+        self.bucket = bucket  # inbound messages; None: no limit
 
 
 class FrameServer:
@@ -154,8 +158,8 @@ class FrameServer:
         clients do not hold a *max_clients* place forever (websockets'
         keepalive cannot detect them: its pings wait behind the full
         buffer). None: never.
-    clock : callable, default time.monotonic
-        Seconds; for the inbound rate limit (injected in tests).
+    clock : Clock, default MonotonicClock()
+        For the inbound rate limit (a ManualClock in tests).
     """
 
     def __init__(
@@ -177,7 +181,7 @@ class FrameServer:
         ping_interval: float | None = 20.0,
         close_timeout: float = 2.0,
         stall_timeout: float | None = 10.0,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Clock | None = None,
     ) -> None:
         if default_format not in FORMATS:
             raise ConfigError(f"default_format must be one of {FORMATS}, got {default_format!r}")
@@ -212,7 +216,7 @@ class FrameServer:
         self.ping_interval = ping_interval
         self.close_timeout = close_timeout
         self.stall_timeout = stall_timeout
-        self._clock = clock
+        self._clock = clock if clock is not None else MonotonicClock()
         self._clients: dict[int, _Client] = {}
         self._next_id = 1
         self._server: Any = None
@@ -231,8 +235,6 @@ class FrameServer:
 
     async def start(self) -> None:
         """Bind and start accepting connections."""
-        from websockets.asyncio.server import serve
-
         self._loop = asyncio.get_running_loop()
         self._server = await serve(
             self._handle,
@@ -354,8 +356,6 @@ class FrameServer:
         return True
 
     async def _writer(self, client: _Client) -> None:
-        from websockets.exceptions import ConnectionClosed
-
         try:
             while True:
                 await client.wake.wait()
@@ -421,21 +421,17 @@ class FrameServer:
         return None
 
     async def _handle(self, ws: Any) -> None:
-        from websockets.exceptions import ConnectionClosed
-
         if len(self._clients) >= self.max_clients:  # lost a handshake race
             self.rejected += 1
             await ws.close(CLOSE_TRY_AGAIN_LATER, "too many clients")
             return
         query = self._query(ws.request.path)
         fmt = query.get("format", self.default_format)
-        client = _Client(
-            self._next_id,
-            ws,
-            fmt if fmt in FORMATS else self.default_format,
-            self.inbound_burst,
-            self._clock(),
-        )
+        bucket = (
+            None if self.inbound_rate is None
+            else TokenBucket(rate=self.inbound_rate, burst=self.inbound_burst, now=self._clock.now())
+        )  # fmt: skip
+        client = _Client(self._next_id, ws, fmt if fmt in FORMATS else self.default_format, bucket)
         self._next_id += 1
         self._clients[client.id] = client
         writer = asyncio.create_task(self._writer(client))
@@ -476,33 +472,31 @@ class FrameServer:
             await self._refuse(client, "unauthorized", "no hello with a token in time")
             return False
         self.inbound += 1
-        data = self._parse(first)
-        if data is None or data.get("type") != HELLO_TYPE or not self._token_ok(data.get("token")):
+        try:
+            hello = check_transport_message(first, max_bytes=None)
+        except ProtocolError:
+            hello = None
+        if hello is None or not self._token_ok(hello.token):
             await self._refuse(
                 client,
                 "unauthorized",
                 'send {"type":"hello","token":...} with the right token first',
             )
             return False
-        self._apply_hello_format(client, data)
+        self._apply_hello_format(client, hello.format)
         self._authenticate(client)
         return True
 
     # --- inbound ------------------------------------------------------------
 
     def _allow(self, client: _Client) -> bool:
-        if self.inbound_rate is None:
+        bucket = client.bucket
+        if bucket is None:
             return True
-        now = self._clock()
-        client.tokens = min(
-            self.inbound_burst, client.tokens + (now - client.refilled) * self.inbound_rate
-        )
-        client.refilled = now
-        if client.tokens >= 1.0:
-            client.tokens -= 1.0
+        now = self._clock.now()
+        if bucket.take(1.0, now=now):
             return True
-        if now - client.rate_error_at >= _RATE_ERROR_INTERVAL:
-            client.rate_error_at = now
+        if bucket.should_report(now=now):
             self._queue(
                 client,
                 encode_error(
@@ -511,22 +505,11 @@ class FrameServer:
             )
         return False
 
-    @staticmethod
-    def _parse(message: str | bytes) -> dict | None:
-        if not isinstance(message, str):
-            return None
-        try:
-            data = json.loads(message)
-        except ValueError:
-            return None
-        return data if isinstance(data, dict) else None
-
     def _reply_error(self, client: _Client, code: str, message: str) -> None:
         self.errors += 1
         self._queue(client, encode_error(code, message))
 
-    def _apply_hello_format(self, client: _Client, data: dict) -> None:
-        fmt = data.get("format")
+    def _apply_hello_format(self, client: _Client, fmt: Any) -> None:
         if fmt is None:
             return
         if fmt in FORMATS:
@@ -539,29 +522,15 @@ class FrameServer:
         if not self._allow(client):
             self.inbound_dropped += 1
             return
-        if not isinstance(message, str):
-            self.inbound_dropped += 1
-            self._reply_error(client, "binary_not_accepted", "send JSON text messages")
-            return
-        if len(message) > self.max_message_size or (
-            4 * len(message) > self.max_message_size
-            and len(message.encode("utf-8")) > self.max_message_size
-        ):
-            self.inbound_dropped += 1
-            self._reply_error(
-                client, "too_large", f"messages are limited to {self.max_message_size} bytes"
-            )
-            return
         try:
-            data = json.loads(message)
-        except ValueError as error:
-            self._reply_error(client, "bad_json", f"not JSON: {error}")
+            hello = check_transport_message(message, max_bytes=self.max_message_size)
+        except ProtocolError as error:
+            if error.code in _UNREAD_CODES:
+                self.inbound_dropped += 1
+            self._reply_error(client, error.code, str(error))
             return
-        if not isinstance(data, dict):
-            self._reply_error(client, "bad_message", "a message must be a JSON object")
-            return
-        if data.get("type") == HELLO_TYPE:
-            self._apply_hello_format(client, data)
+        if hello is not None:
+            self._apply_hello_format(client, hello.format)
             self._queue(client, encode_welcome(client.id, format=client.format))
             return
         if self.on_message is None:

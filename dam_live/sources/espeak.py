@@ -1,4 +1,4 @@
-"""Offline text-to-speech with phoneme timing: libespeak-ng through ctypes.
+"""Offline text-to-speech: text to audio and its timed phonemes, from libespeak-ng through ctypes.
 
 :func:`speak` synthesises text with espeak-ng in its synchronous retrieval
 mode (``AUDIO_OUTPUT_SYNCHRONOUS``, initialised with
@@ -14,8 +14,9 @@ time, so a sentence is fully known before it starts to play.
 
 The library is process-global (one voice, one callback): calls are
 serialised by a lock. It is loaded on first use; :func:`espeak_available`
-says whether it can be. Nothing here plays audio: :func:`play_pcm` tries the
-optional ``sounddevice`` package and returns False when there is no device.
+says whether it can be. :meth:`Speech.write_wav` saves the audio. Nothing
+here plays audio: :func:`play_pcm` tries the optional ``sounddevice`` package
+and returns False when there is no device.
 
 ``struct espeak_EVENT`` (speak_lib.h, API revision 12): ``int type; unsigned
 int unique_identifier; int text_position; int length; int audio_position;
@@ -28,16 +29,18 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
+import os
+import sys
 import threading
-import wave
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..errors import TTSError
+from ..errors import DataError, TTSError
 from ..events import PhonemeEvent
+from ..io import wav as wav_io
 from ..phonemes import SILENCE, PhonemeMapper
 from .tts import WordTiming
 
@@ -47,7 +50,6 @@ __all__ = [
     "Speech",
     "espeak_available",
     "speak",
-    "write_wav",
     "audio_output_available",
     "play_pcm",
     "stop_playback",
@@ -134,6 +136,20 @@ class Speech:
     def duration(self) -> float:
         """Seconds of audio."""
         return len(self.pcm) / self.sample_rate
+
+    def write_wav(self, path: str | os.PathLike) -> Path:
+        """Write the audio as a mono 16-bit WAV file (:func:`dam_live.io.wav.write_wav`).
+
+        Raises
+        ------
+        TTSError
+            The file cannot be written (the message names it): for a caller
+            of this module, every failure to deliver speech is a TTSError.
+        """
+        try:
+            return wav_io.write_wav(path, self.pcm, self.sample_rate)
+        except DataError as error:
+            raise TTSError(str(error)) from None
 
 
 class _Espeak:
@@ -347,25 +363,6 @@ def _timed_events(onsets: list[tuple[float, list[str]]], duration: float) -> lis
     return events
 
 
-def write_wav(path: str | Path, pcm: np.ndarray, sample_rate: int) -> Path:
-    """Write mono int16 *pcm* as a WAV file (stdlib :mod:`wave`)."""
-    path = Path(path)
-    data = np.asarray(pcm, dtype="<i2")
-    if data.ndim != 1:
-        raise TTSError(f"expected mono PCM of shape (N,), got {data.shape}")
-    try:
-        # Open the file first: wave.open on a bad path leaves a half-built
-        # object whose destructor fails.
-        with open(path, "wb") as file, wave.open(file, "wb") as out:
-            out.setnchannels(1)
-            out.setsampwidth(2)
-            out.setframerate(int(sample_rate))
-            out.writeframes(data.tobytes())
-    except OSError as error:
-        raise TTSError(f"{path}: cannot write WAV: {error.strerror or error}") from None
-    return path
-
-
 def audio_output_available() -> bool:
     """True if ``sounddevice`` imports and there is a default output device.
 
@@ -405,8 +402,6 @@ def play_pcm(pcm: np.ndarray, sample_rate: int) -> bool:
 
 def stop_playback() -> None:
     """Stop what :func:`play_pcm` started (barge-in); does nothing without sounddevice."""
-    import sys
-
     sounddevice = sys.modules.get("sounddevice")  # only if play_pcm loaded it
     if sounddevice is None:
         return

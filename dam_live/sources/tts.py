@@ -1,4 +1,4 @@
-"""Hosted-TTS timing messages to phoneme events, as pure functions.
+"""Hosted-TTS timing messages to timed phonemes, as pure functions.
 
 Each adapter reads the message shapes a service documents and returns
 :class:`~dam_live.events.PhonemeEvent` objects in seconds from the start of
@@ -47,6 +47,7 @@ from ..errors import PhonemeError
 from ..events import PhonemeEvent
 from ..phonemes import SILENCE, VOWELS, ipa_to_phonemes, viseme_to_phoneme
 from ..wire.messages import protocol_error
+from .lexicon import pronounce_word
 
 __all__ = [
     "AZURE_TICKS_PER_SECOND",
@@ -367,9 +368,8 @@ def _group_words(
 def word_phonemes(word: str) -> list[str]:
     """Canonical phonemes of an English word (CMU dictionary; digits are
     read one by one; unknown words are spelled letter by letter): the text
-    front end's :func:`dam_live.synth.pronounce_word`."""
-    from .text import pronounce_word  # imported here: it loads the CMU dictionary
-
+    front end's reading, :func:`dam_live.sources.lexicon.pronounce_word`.
+    The first call loads the dictionary."""
     return pronounce_word(word)
 
 

@@ -28,18 +28,25 @@ with columns in its ``channels`` order.
 
 from __future__ import annotations
 
+import json
 import math
+import sys
+import zipfile
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .. import kernels
 from ..errors import TrainingError
 from ..io.capture import Utterance
-from .fit import Packed, choose_classes, class_table, common_channels, pack_utterances
+from ..kernels.training import train_cm_loss, train_cm_projected, train_mmm_loss
+from ..model import default_fallbacks
 from .channels import resolve_channels
+from .fit import Packed, choose_classes, class_table, common_channels, pack_utterances
 from .split import validation_split
+
+# scipy and tqdm (the optional "train" extra) are imported where they are
+# used: the floors and saved baselines work without them (dam-live preview --compare).
 
 __all__ = [
     "CohenMassaro",
@@ -98,8 +105,6 @@ def _setup(
     else:
         classes = tuple(classes)
         if fallbacks is None:
-            from ..model import default_fallbacks
-
             fallbacks = default_fallbacks(classes)
     return _Setup(packed, tuple(classes), dict(fallbacks or {}), class_table(classes, fallbacks or {}))
 
@@ -135,7 +140,7 @@ class CohenMassaro:
     name = "cohen_massaro"
 
     def predict_packed(self, packed: Packed, table: np.ndarray) -> np.ndarray:
-        _, pred, *_ = kernels.train_cm_loss(
+        _, pred, *_ = train_cm_loss(
             packed.times, packed.frame_offsets, table[packed.phoneme], packed.centre,
             packed.instance_offsets, self.alpha, self.theta_back, self.theta_fwd, self.offset,
             self.target, power=self.power, targets=packed.targets, want_grad=False,
@@ -213,7 +218,7 @@ def fit_cohen_massaro(
 
     def projected(z: np.ndarray):
         alpha, tb, tf, off = unpack(z)
-        return kernels.train_cm_projected(
+        return train_cm_projected(
             p.times, p.frame_offsets, cls, p.centre, p.instance_offsets, alpha, tb, tf, off,
             power=power, ridge=ridge, targets=p.targets,
         )
@@ -250,7 +255,7 @@ def fit_cohen_massaro(
             z = base.copy()
             z[:, :, c] = zc.reshape(4, K)
             alpha, tb, tf, off = unpack(z.ravel())
-            loss, _, _, ga, gb, gf, go = kernels.train_cm_projected(
+            loss, _, _, ga, gb, gf, go = train_cm_projected(
                 p.times, p.frame_offsets, cls, p.centre, p.instance_offsets, alpha, tb, tf, off,
                 power=power, ridge=ridge, targets=p.targets, channel=c,
             )
@@ -307,7 +312,7 @@ class MMM:
     name = "mmm"
 
     def predict_packed(self, packed: Packed, table: np.ndarray) -> np.ndarray:
-        _, pred, _, _ = kernels.train_mmm_loss(
+        _, pred, _, _ = train_mmm_loss(
             packed.frame_offsets, table[packed.frame_phoneme], _mmm_weights(packed, self.weighting),
             self.means, self.precision, smoothing=self.smoothing, order=self.order,
             targets=packed.targets, want_grad=False,
@@ -355,7 +360,7 @@ def _mmm_refine(packed, labels, weights, means, precision, smoothing, order, ite
     def objective(z):
         m = z[: K * C].reshape(K, C)
         s = np.exp(z[K * C :]).reshape(K, C)
-        loss, _, gm, gs = kernels.train_mmm_loss(
+        loss, _, gm, gs = train_mmm_loss(
             packed.frame_offsets, labels, weights, m, s, smoothing=smoothing, order=order,
             targets=packed.targets,
         )
@@ -425,7 +430,7 @@ def fit_mmm(
             val_w = _mmm_weights(val_part.packed, weighting)
             errors = np.empty((grid.size, len(setup.packed.channels)))
             for g, lam in enumerate(grid):
-                _, pred, _, _ = kernels.train_mmm_loss(
+                _, pred, _, _ = train_mmm_loss(
                     val_part.packed.frame_offsets, val_part.frame_class, val_w, means, 1.0 / variance,
                     smoothing=lam, order=order, targets=val_part.packed.targets, want_grad=False,
                 )
@@ -440,7 +445,7 @@ def fit_mmm(
                 fit_part.packed, fit_part.frame_class, _mmm_weights(fit_part.packed, weighting), means,
                 1.0 / variance, smoothing, order, refine_iterations,
             )
-            loss, _, _, _ = kernels.train_mmm_loss(
+            loss, _, _, _ = train_mmm_loss(
                 val_part.packed.frame_offsets, val_part.frame_class, _mmm_weights(val_part.packed, weighting),
                 m, s, smoothing=smoothing, order=order, targets=val_part.packed.targets, want_grad=False,
             )
@@ -536,8 +541,6 @@ class _NoBar:
 def _bar(total: int, enabled: bool, desc: str) -> Any:
     if not enabled:
         return _NoBar()
-    import sys
-
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, file=sys.stderr, leave=False)
@@ -562,8 +565,6 @@ _TYPES = {"cohen_massaro": CohenMassaro, "mmm": MMM, "static": StaticPoses, "mea
 def save_baselines(path: Any, baselines: Mapping[str, Any], *, train_uids: Sequence[str]) -> None:
     """Write fitted baselines (any of cohen_massaro, mmm, static, mean_pose)
     to one ``.npz`` file, with the training utterance ids they were fitted on."""
-    import json
-
     arrays: dict[str, np.ndarray] = {}
     header: dict[str, Any] = {"format": BASELINES_FORMAT, "train_uids": sorted(train_uids), "models": {}}
     for name, model in baselines.items():
@@ -592,9 +593,6 @@ def load_baselines(path: Any) -> tuple[dict[str, Any], list[str]]:
     TrainingError
         The file is missing, not a baselines file, or of another format.
     """
-    import json
-    import zipfile
-
     try:
         with np.load(path, allow_pickle=False) as data:
             header = json.loads(bytes(data["header"]).decode("utf-8"))

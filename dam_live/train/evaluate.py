@@ -24,6 +24,7 @@ its validation split inside the training part, never on the test part.
 from __future__ import annotations
 
 import math
+import os
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -31,7 +32,11 @@ import numpy as np
 from ..errors import TrainingError
 from ..io.capture import Utterance
 from ..model import DamModel
+from ..stream import StreamingEvaluator
+from ..synth import synthesize
+from .baselines import fit_cohen_massaro, fit_mean_pose, fit_mmm, fit_static, load_baselines, save_baselines
 from .channels import MAIN_CHANNELS
+from .fit import choose_classes, common_channels, fit_dam, fit_settings, pack_utterances
 from .split import DEFAULT_TEST_FRACTION, SPLIT_SALT, split_utterances
 
 __all__ = [
@@ -74,8 +79,6 @@ def _columns(model_channels: Sequence[str], channels: Sequence[str]) -> list[int
 
 def predict_offline(model: DamModel, utterance: Utterance, channels: Sequence[str]) -> np.ndarray:
     """DAM frames [shape=(T, len(channels))] at the utterance's frame times."""
-    from ..synth import synthesize
-
     frames = synthesize(model, utterance.events, utterance.times, strict=False)
     return frames[:, _columns(model.channels, channels)]
 
@@ -88,8 +91,6 @@ def predict_streaming(
     Each event is pushed once the frame clock reaches ``start - lookahead``;
     each frame is asked for at its own time, after the pushes due by then.
     """
-    from ..stream import StreamingEvaluator
-
     evaluator = StreamingEvaluator(model, strict=False)
     events = utterance.events
     out = np.empty((len(utterance.times), model.n_channels))
@@ -151,9 +152,6 @@ def fit_baselines(
     power: float = 1.0,
 ) -> dict[str, Any]:
     """Fit Cohen-Massaro, MMM and the two floors on *train* (DAM's class rule)."""
-    from .baselines import fit_cohen_massaro, fit_mean_pose, fit_mmm, fit_static
-    from .fit import choose_classes, pack_utterances
-
     classes, fallbacks, _ = choose_classes(pack_utterances(train, channels), min_frames=min_frames)
     common = dict(channels=tuple(channels), classes=classes, fallbacks=fallbacks)
     return {
@@ -166,12 +164,8 @@ def fit_baselines(
 
 def _reuse_baselines(path: Any, train: Sequence[Utterance], channels: Sequence[str], say) -> dict[str, Any] | None:
     """The baselines saved at *path* if they fit this evaluation, else None."""
-    import os
-
     if path is None or not os.path.exists(path):
         return None
-    from .baselines import load_baselines
-
     saved, uids = load_baselines(path)
     if set(uids) != {u.uid for u in train}:
         say(f"{path} was fitted on other training utterances: fitting again")
@@ -255,8 +249,6 @@ def evaluate(
     TrainingError
         Overlapping train and test data, no shared channels, too few utterances.
     """
-    from .fit import fit_dam, fit_settings
-
     say = log or (lambda line: None)
     split = None
     recorded = recorded_training_uids(model)
@@ -271,8 +263,6 @@ def evaluate(
     train, test = list(train), list(test)
     _check_disjoint(train, test)
     test_ids = {u.uid for u in test}
-
-    from .fit import common_channels
 
     available = set(common_channels(train)) & set(common_channels(test))
     channels = tuple(c for c in model.channels if c in available)
@@ -304,8 +294,6 @@ def evaluate(
         say(f"fitting the baselines on {len(train)} training utterances")
         baselines = fit_baselines(train, channels, min_frames=int(settings["min_frames"]), progress=progress)
         if baselines_file is not None:
-            from .baselines import save_baselines
-
             save_baselines(baselines_file, baselines, train_uids=[u.uid for u in train])
             say(f"saved the fitted baselines to {baselines_file}")
 

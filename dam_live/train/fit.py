@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import datetime as _datetime
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping, NamedTuple, Sequence
@@ -44,10 +45,14 @@ import numpy as np
 from .. import __version__
 from ..errors import TrainingError
 from ..io.capture import Utterance
+from ..kernels.training import cholesky_solve, train_dam_gram, train_dam_loss
 from ..model import OUTPUT_FORMS, DamModel, default_fallbacks
 from ..phonemes import PHONEMES, SILENCE
 from ..timeline import instances_from_segments, resolve_segments
 from .channels import resolve_channels
+
+# scipy and tqdm (the optional "train" extra) are imported where they are
+# used: packing and choose_classes run without them (dam-live preview --compare).
 
 __all__ = [
     "DEFAULT_RIDGE",
@@ -199,11 +204,10 @@ def pack_utterances(
     frame_phoneme, frame_duration = [], []
     channels = tuple(channels)
     for utterance in utterances:
-        try:
-            values = utterance.select(channels).values
-        except ValueError:
-            missing = [c for c in channels if c not in utterance.channels]
-            raise TrainingError(f"utterance {utterance.uid!r} has no channel {missing[0]!r}") from None
+        missing = [c for c in channels if c not in utterance.channels]
+        if missing:
+            raise TrainingError(f"utterance {utterance.uid!r} has no channel {missing[0]!r}")
+        values = utterance.select(channels).values
         t = np.asarray(utterance.times, np.float64)
         if t.ndim != 1 or t.size != values.shape[0] or t.size == 0:
             raise TrainingError(f"utterance {utterance.uid!r}: times and values do not match")
@@ -386,13 +390,11 @@ class _Problem:
     def animeme_step(
         self, before: np.ndarray, after: np.ndarray, lead: float, weight: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        from .. import kernels
-
         p = self.p
         shared = bool(
             np.all(before == before[:, :1]) and np.all(after == after[:, :1]) and np.all(weight == weight[:, :1])
         )
-        gram, rhs = kernels.train_dam_gram(
+        gram, rhs = train_dam_gram(
             p.times, p.frame_offsets, self.cls, p.centre - lead, p.dur, p.dspan, p.instance_offsets,
             before, after, order=self.M, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
             normalised=self.normalised, targets=p.targets, channel_shared=shared, weight=weight,
@@ -409,16 +411,16 @@ class _Problem:
                 # The system is symmetric positive definite; the numba Cholesky stays
                 # fast where a threaded LAPACK stalls on busy cores.
                 if self.fixed_rest is None:
-                    solution[:, columns] = kernels.cholesky_solve(system, rhs[:, columns])
+                    solution[:, columns] = cholesky_solve(system, rhs[:, columns])
                 else:
                     # Column 0 of the design is ones: Phi^T (y - r) = rhs - G[:, 0] r.
                     rest = self.fixed_rest[columns]
                     shifted = rhs[1:, columns] - np.outer(gram[g][1:, 0], rest)
                     solution[0, columns] = rest
-                    solution[1:, columns] = kernels.cholesky_solve(
+                    solution[1:, columns] = cholesky_solve(
                         np.ascontiguousarray(system[1:, 1:]), np.ascontiguousarray(shifted)
                     )
-            except ValueError:
+            except TrainingError:  # not positive definite
                 raise TrainingError(
                     "the animeme system is singular: use a ridge > 0 or more data"
                 ) from None
@@ -427,10 +429,8 @@ class _Problem:
         return coef, rest
 
     def loss(self, coef, rest, before, after, lead, weight):
-        from .. import kernels
-
         p = self.p
-        return kernels.train_dam_loss(
+        return train_dam_loss(
             p.times, p.frame_offsets, self.cls, p.centre - lead, p.dur, p.dspan, p.instance_offsets,
             coef, before, after, rest, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
             normalised=self.normalised, targets=p.targets, want_lead=bool(self.s["learn_lead"]),
@@ -685,7 +685,7 @@ def fit_dam(
     TrainingError
         No usable data, a bad setting, a missing channel.
     """
-    from scipy.optimize import minimize
+    import scipy.optimize  # noqa: F401 (fail now, not after packing, without the train extra)
 
     started = time.perf_counter()
     unknown = sorted(set(settings) - set(FIT_DEFAULTS))
@@ -804,8 +804,6 @@ class _NoBar:
 def _progress(total: int, *, enabled: bool):
     if not enabled:
         return _NoBar()
-    import sys
-
     from tqdm import tqdm
 
     return tqdm(total=total, desc="dam-live train", unit="round", file=sys.stderr, leave=False)

@@ -39,8 +39,21 @@ import numpy as np
 
 from ..errors import ConfigError, DataError, TrainingError
 from ..io.capture import Utterance
-from .crossmap import crossmap, mapping_dict, reconstruct, reconstruction_error, write_mapping, write_signals_csv
+from ..io.dataset import load_dataset
+from ..io.textgrid import read_phones, write_textgrid
+from ..sources.align import Aligner, align
+from ..train.split import split_uids, split_utterances
+from .crossmap import (
+    arkit_poses,
+    crossmap,
+    mapping_dict,
+    reconstruct,
+    reconstruction_error,
+    write_mapping,
+    write_signals_csv,
+)
 from .keyshapes import KeyShapes, LipFrames, draw_sheet, find_keyshapes, frame_phonemes, load_tracked
+from .track import FaceMeshTracker, extract_audio, probe_video, track_video, write_track_csv
 
 __all__ = [
     "find_textgrid",
@@ -88,8 +101,6 @@ def signal_utterances(
         no TextGrid or no tracked frame are skipped (logged).
     weights : np.ndarray [shape=(N, K)], the weights of every frame
     """
-    from ..io.textgrid import read_phones
-
     if weights is None:
         weights = crossmap(frames.lips, keys.lips).weights
     result = []
@@ -188,8 +199,6 @@ def find_transcript(video: str | os.PathLike, folders: Sequence[str | os.PathLik
 
 
 def _split(uids: Sequence[str]) -> tuple[list[str], list[str]]:
-    from ..train.split import split_uids
-
     try:
         return split_uids(list(uids))
     except TrainingError:
@@ -249,11 +258,7 @@ def from_videos(
     ------
     DataError, AlignError, TrackError, TrainingError
     """
-    from ..sources.align import Aligner, align
-    from ..io.dataset import load_dataset
-    from ..io.textgrid import write_textgrid
-    from ..train.fit import fit_dam
-    from .track import FaceMeshTracker, extract_audio, probe_video, track_video, write_track_csv
+    from ..train.fit import fit_dam  # the training stage loads numba and scipy
 
     say = log or (lambda line: None)
     out = Path(out_dir)
@@ -299,8 +304,6 @@ def from_videos(
         f"({100 * signals['reconstruction']['unexplained']:.1f}% unexplained)"
     )
     if arkit_folders:
-        from .crossmap import arkit_poses
-
         mapping = mapping_dict(keys.names, arkit_poses=arkit_poses(keys.names, keys.sources, arkit_folders))
     else:
         mapping = mapping_dict(keys.names, rig_shapes=rig_shapes)
@@ -389,8 +392,7 @@ def evaluate_on_landmarks(
         the counts), plus ``"reconstruction"`` (the cross-mapping error of
         *frames*).
     """
-    from ..train.evaluate import evaluate, predict_offline, score_predictions
-    from ..train.split import split_utterances
+    from ..train.evaluate import evaluate, predict_offline, score_predictions  # numba, scipy
 
     if baselines not in ("all", "floors"):
         raise ConfigError(f"baselines must be 'all' or 'floors', got {baselines!r}")

@@ -63,12 +63,11 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import logging
 import math
 import os
-import shutil
 import subprocess
+import warnings
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,6 +75,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError, TrackError
+from ..io.media import audio_to_wav, parse_number, parse_rate, probe_media, require_tool
 
 __all__ = [
     "LIP_LANDMARK_IDS",
@@ -198,7 +198,7 @@ def similarity_fit(
     points = np.asarray(points, dtype=np.float64)
     reference = np.asarray(reference, dtype=np.float64)
     if points.shape != reference.shape or points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
-        raise ValueError(f"expected two (P>=3, 3) arrays, got {points.shape} and {reference.shape}")
+        raise DataError(f"expected two (P>=3, 3) point arrays, got {points.shape} and {reference.shape}")
     mp, mr = points.mean(0), reference.mean(0)
     p0, r0 = points - mp, reference - mr
     u, sv, vt = np.linalg.svd(r0.T @ p0)
@@ -265,7 +265,7 @@ def lip_measures(lips: np.ndarray) -> dict[str, np.ndarray]:
     """
     lips = np.asarray(lips, dtype=np.float64)
     if lips.shape[-2:] != (len(LIP_LANDMARK_IDS), 3):
-        raise ValueError(f"expected (..., {len(LIP_LANDMARK_IDS)}, 3) lip landmarks, got {lips.shape}")
+        raise DataError(f"expected (..., {len(LIP_LANDMARK_IDS)}, 3) lip landmarks, got {lips.shape}")
 
     def at(landmark: int) -> np.ndarray:
         return lips[..., _LIP_POS[landmark], :]
@@ -318,54 +318,22 @@ class VideoInfo:
     audio_start: float = 0.0
 
 
-def _need(tool: str) -> str:
-    found = shutil.which(tool)
-    if found is None:
-        raise TrackError(f"{tool} is not installed (apt-get install ffmpeg)")
-    return found
-
-
-def _rate(text: str | None) -> float | None:
-    if not text or text in ("0/0", "N/A"):
-        return None
-    num, _, den = text.partition("/")
-    try:
-        value = float(num) / float(den or 1)
-    except (ValueError, ZeroDivisionError):
-        return None
-    return value if value > 0 and math.isfinite(value) else None
-
-
-def _float(text: object) -> float | None:
-    try:
-        value = float(text)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        return None
-    return value if math.isfinite(value) else None
-
-
 def probe_video(path: str | os.PathLike) -> VideoInfo:
-    """Size, frame rate, duration and audio of a video (ffprobe).
+    """Size, frame rate, duration and audio of a video
+    (:func:`dam_live.io.media.probe_media`).
 
     Raises
     ------
     DataError
-        Missing file, or a file without a video stream.
+        Missing file, a file ffprobe cannot read, or a file without a video
+        stream.
     TrackError
         ffprobe is not installed.
     """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such video file")
-    command = [_need("ffprobe"), "-v", "error", "-show_streams", "-show_format", "-of", "json", str(path)]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=60, check=False)
-    if result.returncode != 0:
-        message = result.stderr.strip().splitlines()[-1:] or ["unknown error"]
-        raise DataError(f"{path}: ffprobe cannot read it: {message[0]}")
-    try:
-        data = json.loads(result.stdout)
-    except json.JSONDecodeError:
-        raise DataError(f"{path}: ffprobe gave no readable description") from None
+    data = probe_media(path, tool_error=TrackError)
     streams = data.get("streams", [])
     video = next((s for s in streams if s.get("codec_type") == "video"), None)
     if video is None:
@@ -376,14 +344,14 @@ def probe_video(path: str | os.PathLike) -> VideoInfo:
         raise DataError(f"{path}: the video stream has no frame size")
     rotation = 0.0
     for side in video.get("side_data_list") or []:
-        rotation = _float(side.get("rotation")) or rotation
-    rotation = _float((video.get("tags") or {}).get("rotate")) or rotation
+        rotation = parse_number(side.get("rotation")) or rotation
+    rotation = parse_number((video.get("tags") or {}).get("rotate")) or rotation
     if round(abs(rotation)) % 180 == 90:  # ffmpeg turns the frames upright when decoding
         width, height = height, width
-    fps = _rate(video.get("avg_frame_rate")) or _rate(video.get("r_frame_rate"))
+    fps = parse_rate(video.get("avg_frame_rate")) or parse_rate(video.get("r_frame_rate"))
     if fps is None:
         raise DataError(f"{path}: the video stream has no frame rate")
-    duration = _float(video.get("duration")) or _float((data.get("format") or {}).get("duration"))
+    duration = parse_number(video.get("duration")) or parse_number((data.get("format") or {}).get("duration"))
     count = video.get("nb_frames")
     frame_count = int(count) if str(count).isdigit() else (round(duration * fps) if duration else None)
     return VideoInfo(
@@ -393,8 +361,8 @@ def probe_video(path: str | os.PathLike) -> VideoInfo:
         duration=duration,
         frame_count=frame_count,
         has_audio=audio is not None,
-        video_start=_float(video.get("start_time")) or 0.0,
-        audio_start=_float((audio or {}).get("start_time")) or 0.0,
+        video_start=parse_number(video.get("start_time")) or 0.0,
+        audio_start=parse_number((audio or {}).get("start_time")) or 0.0,
     )
 
 
@@ -413,7 +381,7 @@ def iter_frames(path: str | os.PathLike, info: VideoInfo | None = None) -> Itera
     path = Path(path)
     info = info or probe_video(path)
     command = [
-        _need("ffmpeg"), "-v", "error", "-nostdin", "-i", str(path), "-map", "0:v:0",
+        require_tool("ffmpeg", tool_error=TrackError), "-v", "error", "-nostdin", "-i", str(path), "-map", "0:v:0",
         "-f", "rawvideo", "-pix_fmt", "rgb24", "-",
     ]  # fmt: skip
     frame_bytes = info.width * info.height * 3
@@ -440,7 +408,8 @@ def extract_audio(
     sample_rate: int = 16000,
     info: VideoInfo | None = None,
 ) -> Path:
-    """Write a video's audio as a mono 16-bit PCM WAV for the aligner.
+    """Write a video's audio as a mono 16-bit PCM WAV for the aligner
+    (:func:`dam_live.io.media.audio_to_wav`).
 
     The audio is shifted so that its time 0 is the first video frame (a
     stream that starts later is padded with silence, one that starts
@@ -454,24 +423,13 @@ def extract_audio(
     TrackError
         ffmpeg is missing or fails.
     """
-    video, out = Path(video), Path(out)
+    video = Path(video)
     info = info or probe_video(video)
     if not info.has_audio:
         raise DataError(f"{video}: no audio stream to extract")
-    offset = info.audio_start - info.video_start
-    filters = []
-    if offset > 1e-4:
-        filters = ["-af", f"adelay={round(offset * 1000)}:all=1"]
-    elif offset < -1e-4:
-        filters = ["-af", f"atrim=start={-offset:.6f},asetpts=PTS-STARTPTS"]
-    command = [
-        _need("ffmpeg"), "-v", "error", "-nostdin", "-y", "-i", str(video), "-map", "0:a:0",
-        *filters, "-ac", "1", "-ar", str(int(sample_rate)), "-c:a", "pcm_s16le", str(out),
-    ]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
-    if result.returncode != 0:
-        raise TrackError(f"ffmpeg could not extract the audio of {video}: {result.stderr.strip()[-300:]}")
-    return out
+    return audio_to_wav(
+        video, out, sample_rate=sample_rate, delay=info.audio_start - info.video_start, tool_error=TrackError
+    )
 
 
 # --- the tracker -------------------------------------------------------------------
@@ -488,8 +446,6 @@ def tracker_available() -> bool:
 
 def _import_face_mesh():
     os.environ.setdefault("GLOG_minloglevel", "2")  # MediaPipe's start-up chatter
-    import warnings
-
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # protobuf deprecation warnings at import
@@ -523,8 +479,6 @@ class FaceMeshTracker:
         min_tracking_confidence: float = 0.5,
     ) -> None:
         face_mesh = _import_face_mesh()
-        import warnings
-
         # protobuf 4 warns on every processed frame about an API MediaPipe uses.
         warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype", category=UserWarning)
         self._mesh = face_mesh.FaceMesh(

@@ -32,6 +32,10 @@ Anything malformed raises :class:`~dam_live.errors.ProtocolError` whose
 it from any exception. Nothing here does I/O or keeps state: checks that
 need the stream's history (time going backwards, unknown stream, rate
 limits) are made by :mod:`dam_live.live.runner` with the same codes.
+
+A WebSocket transport first screens each message with
+:func:`check_transport_message` (text, size, a JSON object, ``hello``)
+and hands everything but hello on, as text, to the runner.
 """
 
 from __future__ import annotations
@@ -67,6 +71,7 @@ __all__ = [
     "error_code",
     "parse_message",
     "parse_object",
+    "check_transport_message",
     "message_id_of",
     "message_from_osc",
     "encode_ack",
@@ -106,8 +111,8 @@ ERROR_CODES: dict[str, str] = {
     "rate_limited": "too many events per second from this client",
     "unauthorized": "a token is required (send hello first) or the token is wrong",
     "internal": "the server failed to handle the message (a bug; it keeps running)",
-    # Sent by the WebSocket transport (dam_live.live.websocket) before a
-    # message reaches the runner:
+    # Sent by the WebSocket transport (dam_live.live.websocket, through
+    # check_transport_message) before a message reaches the runner:
     "binary_not_accepted": "a binary WebSocket message (send JSON text)",
     "bad_message": "the JSON is not an object (WebSocket transport)",
     "bad_format": "hello asked for a frame format other than json or binary",
@@ -486,6 +491,49 @@ def _events(items: Sequence[Any], alphabet: str, max_events: int, *, single: boo
             raise protocol_error("too_many_events", f"more than {max_events} events in one message")
         previous = end if end is not None else start + 1e-6
     return events
+
+
+def check_transport_message(data: Any, *, max_bytes: int | None = DEFAULT_MAX_MESSAGE_BYTES) -> HelloMessage | None:
+    """The WebSocket transport's checks of one inbound message.
+
+    Parameters
+    ----------
+    data : str or bytes
+        The message as received (a binary WebSocket message is bytes).
+    max_bytes : int or None, default 65536
+        Longest accepted message in UTF-8 bytes; None: no limit.
+
+    Returns
+    -------
+    HelloMessage or None
+        The hello, for the transport to handle (its token and frame format
+        are taken as sent: a token that is not a string is a wrong one, a
+        format that is not one the transport offers is answered
+        ``bad_format`` by it); None for any other JSON object, which the
+        transport hands on, as the text it got, to the runner.
+
+    Raises
+    ------
+    ProtocolError
+        ``binary_not_accepted`` (bytes), ``too_large``, ``bad_json`` or
+        ``bad_message`` (not an object): the transport sends
+        :func:`~dam_live.wire.frames.encode_error` of the code and message.
+    """
+    if not isinstance(data, str):
+        raise protocol_error("binary_not_accepted", "send JSON text messages")
+    if max_bytes is not None and (
+        len(data) > max_bytes or (4 * len(data) > max_bytes and len(data.encode("utf-8")) > max_bytes)
+    ):
+        raise protocol_error("too_large", f"messages are limited to {max_bytes} bytes")
+    try:
+        value = json.loads(data)
+    except ValueError as error:
+        raise protocol_error("bad_json", f"not JSON: {error}") from None
+    if not isinstance(value, dict):
+        raise protocol_error("bad_message", "a message must be a JSON object")
+    if value.get("type") != HelloMessage.type:
+        return None
+    return HelloMessage(value.get("token"), value.get("format"))
 
 
 def message_id_of(data: Any, *, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> str | int | None:

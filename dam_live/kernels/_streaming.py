@@ -1,0 +1,87 @@
+"""The evaluation kernels: per-frame, explicit signatures, ``cache=True``.
+
+Private: :mod:`dam_live.kernels.streaming` validates their arguments.
+Explicit signatures compile them when this module is imported (or load
+them from the on-disk cache), never during a frame. The argument
+convention is in the docstring of :mod:`dam_live.kernels`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ._shared import _accumulate, _fade_weight, _finish
+
+#: The model's part of both signatures, in the order of
+#: :class:`dam_live.model.KernelArgs`: coef, span_before, span_after,
+#: weight, truncation, epsilon, reach, normalised, shared_span, hold_ends,
+#: laplace, rest.
+_MODEL_TYPES = (
+    "float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64, float64, "
+    "float64, boolean, boolean, boolean, boolean, float64[::1]"
+)
+_BLOCK_SIGNATURE = (
+    "void(float64[::1], int32[::1], float64[::1], float64[::1], float64[::1], float64[::1], "
+    f"float64, {_MODEL_TYPES}, float64[:, ::1])"
+)
+_STREAMS_SIGNATURE = (
+    "void(float64[::1], int32[::1], int32[:, ::1], float64[:, ::1], float64[:, ::1], "
+    f"float64[:, ::1], float64[:, ::1], float64, {_MODEL_TYPES}, float64[:, ::1])"
+)
+
+
+@njit(_BLOCK_SIGNATURE, cache=True)
+def _evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_before, span_after, weight,
+                    truncation, epsilon, reach, normalised, shared_span, hold_ends, laplace, rest, out):
+    """Frames at sorted *times* of one stream into out (T, C).
+
+    Instances are sorted by centre; a moving lower pointer skips the ones
+    more than *reach* before the frame.
+    """
+    n_channels = coef.shape[2]
+    n = mu.shape[0]
+    acc = np.empty(n_channels)
+    numerator = np.empty(n_channels)
+    denominator = np.empty(n_channels)
+    lo = 0
+    for i in range(times.shape[0]):
+        t = times[i]
+        while lo < n and mu[lo] < t - reach:
+            lo += 1
+        numerator[:] = 0.0
+        denominator[:] = 0.0
+        j = lo
+        while j < n and mu[j] <= t + reach:
+            g = _fade_weight(t, fade[j], fade_length)
+            _accumulate(t, cls[j], mu[j], dur[j], dspan[j], g, coef, span_before, span_after,
+                        weight, truncation, shared_span, hold_ends, laplace, acc, numerator, denominator)
+            j += 1
+        _finish(rest, numerator, denominator, epsilon, normalised, out[i])
+
+
+@njit(_STREAMS_SIGNATURE, cache=True)
+def _evaluate_streams(times, counts, cls, mu, dur, dspan, fade, fade_length, coef, span_before,
+                      span_after, weight, truncation, epsilon, reach, normalised, shared_span, hold_ends,
+                      laplace, rest, out):
+    """One tick of many streams sharing one model: stream s at times[s] from
+    its counts[s] instances (sorted by centre) in row s of the instance
+    arrays, into out (S, C)."""
+    n_channels = coef.shape[2]
+    acc = np.empty(n_channels)
+    numerator = np.empty(n_channels)
+    denominator = np.empty(n_channels)
+    for s in range(times.shape[0]):
+        t = times[s]
+        numerator[:] = 0.0
+        denominator[:] = 0.0
+        for j in range(counts[s]):
+            if mu[s, j] < t - reach:
+                continue
+            if mu[s, j] > t + reach:
+                break  # sorted by centre: the rest are further ahead
+            g = _fade_weight(t, fade[s, j], fade_length)
+            _accumulate(t, cls[s, j], mu[s, j], dur[s, j], dspan[s, j], g, coef, span_before,
+                        span_after, weight, truncation, shared_span, hold_ends, laplace, acc, numerator,
+                        denominator)
+        _finish(rest, numerator, denominator, epsilon, normalised, out[s])

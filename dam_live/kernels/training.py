@@ -1,0 +1,261 @@
+"""Public wrappers of the training kernels: validation and output allocation.
+
+Each function checks and converts its inputs (float64 / int32 / int64,
+C-contiguous, writable), allocates the outputs and runs the private kernel
+of :mod:`._training`, serially on small inputs and in a fixed number of
+parallel chunks on large ones (bit-identical either way up to summation
+order; see ``tests/test_kernels_train.py``). Bad inputs and singular
+systems raise :class:`~dam_live.errors.TrainingError`.
+
+The packed layout of utterances (``frame_offsets``, ``instance_offsets``)
+is described in :mod:`._training`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import TrainingError
+from ._training import (
+    _cholesky_solve,
+    _class_support,
+    _cm_channel,
+    _cm_loss,
+    _cm_loss_chunk,
+    _cm_projected,
+    _dam_gram,
+    _dam_gram_chunk,
+    _dam_loss,
+    _dam_loss_chunk,
+    _mmm_loss,
+    _mmm_loss_chunk,
+)
+
+__all__ = [
+    "cholesky_solve",
+    "train_dam_gram",
+    "train_dam_loss",
+    "train_cm_loss",
+    "train_cm_projected",
+    "train_mmm_loss",
+]
+
+#: Utterance chunks of the parallel training kernels. Fixed (not the thread
+#: count) so that results are bit-identical on any machine.
+_TRAIN_CHUNKS = 8
+
+
+#: Below this many frame-channel values a training kernel runs serially:
+#: waking threads costs more than it saves on small inputs (tests, eval).
+_PARALLEL_MIN_WORK = 250_000
+
+
+def _n_chunks(n_items):
+    return int(max(1, min(n_items, _TRAIN_CHUNKS)))
+
+
+def _serial(n_frames, n_channels):
+    return n_frames * n_channels < _PARALLEL_MIN_WORK
+
+
+def _f64(a, ndim):
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    if a.ndim != ndim:
+        raise TrainingError(f"expected a {ndim}-D array, got shape {a.shape}")
+    if not a.flags.writeable:  # numba takes mutable arrays (model arrays are read-only)
+        a = a.copy()
+    return a
+
+
+def _i64(a):
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def _i32(a):
+    return np.ascontiguousarray(a, dtype=np.int32)
+
+
+def _check_packed(times, frame_offsets, instance_offsets, n_instances):
+    if frame_offsets.shape != instance_offsets.shape or frame_offsets.ndim != 1:
+        raise TrainingError("frame_offsets and instance_offsets must be 1-D of equal length (Q + 1)")
+    if frame_offsets[0] != 0 or frame_offsets[-1] != times.shape[0] or np.any(np.diff(frame_offsets) < 0):
+        raise TrainingError("frame_offsets must rise from 0 to the number of frames")
+    if instance_offsets[0] != 0 or instance_offsets[-1] != n_instances or np.any(np.diff(instance_offsets) < 0):
+        raise TrainingError("instance_offsets must rise from 0 to the number of instances")
+
+
+def cholesky_solve(a, b):
+    """x [shape=(n,) or (n, r)] solving a x = b for a symmetric positive
+    definite a (n, n). Raises TrainingError if a is not positive definite."""
+    a = np.array(a, dtype=np.float64, order="C")
+    b = np.asarray(b, dtype=np.float64)
+    vector = b.ndim == 1
+    x = np.array(b.reshape(b.shape[0], -1), dtype=np.float64, order="C")
+    if a.ndim != 2 or a.shape[0] != a.shape[1] or x.shape[0] != a.shape[0]:
+        raise TrainingError(f"shapes do not match: a {a.shape}, b {b.shape}")
+    try:
+        _cholesky_solve(a, x)
+    except ValueError as error:  # raised inside the kernel
+        raise TrainingError(str(error)) from None
+    return x[:, 0] if vector else x
+
+
+def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
+                   *, order, truncation, epsilon, normalised, targets, channel_shared, weight=None,
+                   hold_ends=False, laplace=False):
+    """Normal equations of the DAM animeme step (see :func:`._training._dam_gram`);
+    *weight* (K, C) are the dominance weights (default ones), *hold_ends*
+    clamps the normalised time to [-1/2, 1/2], *laplace* makes the
+    dominance exponential.
+
+    Returns
+    -------
+    gram : np.ndarray [shape=(G, P, P)], G = 1 if channel_shared else C, P = 1 + K (order + 1)
+    rhs : np.ndarray [shape=(P, C)]
+    """
+    times, targets = _f64(times, 1), _f64(targets, 2)
+    frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
+    mu = _f64(mu, 1)
+    _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
+    span_before, span_after = _f64(span_before, 2), _f64(span_after, 2)
+    weight = np.ones_like(span_before) if weight is None else _f64(weight, 2)
+    n_params = 1 + span_before.shape[0] * (order + 1)
+    groups = 1 if channel_shared else targets.shape[1]
+    gram = np.zeros((groups, n_params, n_params))
+    rhs = np.zeros((n_params, targets.shape[1]))
+    args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets,
+            span_before, span_after, weight, int(order), float(truncation), float(epsilon),
+            bool(normalised), bool(hold_ends), bool(laplace), targets, gram, rhs)
+    if _serial(*targets.shape):
+        _dam_gram_chunk(0, frame_offsets.shape[0] - 1, *args,
+                        _class_support(span_before, span_after, float(truncation)))
+    else:
+        _dam_gram(*args, _n_chunks(frame_offsets.shape[0] - 1))
+    return gram, rhs
+
+
+def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
+                   span_after, rest, *, truncation, epsilon, normalised, targets, want_lead=True,
+                   weight=None, want_weight=False, hold_ends=False, laplace=False):
+    """DAM squared error, prediction and gradients (see :func:`._training._dam_loss`);
+    *weight* (K, C) are the dominance weights (default ones), *hold_ends*
+    clamps the normalised time to [-1/2, 1/2], *laplace* makes the
+    dominance exponential.
+
+    Returns
+    -------
+    loss : float
+    pred : np.ndarray [shape=(T, C)]
+    grad_before, grad_after : np.ndarray [shape=(K, C)], dE/dlog(sigma)
+    grad_lead : float, dE/dlead (per second; 0 unless want_lead)
+    grad_weight : np.ndarray [shape=(K, C)], dE/dlog(weight); only returned,
+        as a sixth item, when want_weight
+    """
+    times, targets, coef = _f64(times, 1), _f64(targets, 2), _f64(coef, 3)
+    frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
+    mu = _f64(mu, 1)
+    _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
+    pred = np.empty_like(targets)
+    grad_before = np.zeros((coef.shape[0], coef.shape[2]))
+    grad_after = np.zeros_like(grad_before)
+    span_before, span_after = _f64(span_before, 2), _f64(span_after, 2)
+    weight = np.ones_like(span_before) if weight is None else _f64(weight, 2)
+    grad_weight = np.zeros_like(grad_before)
+    args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets, coef,
+            span_before, span_after, weight, _f64(rest, 1), float(truncation), float(epsilon),
+            bool(normalised), bool(hold_ends), bool(laplace), bool(want_lead), targets, pred, grad_before,
+            grad_after, grad_weight)
+    if _serial(*targets.shape):
+        loss, lead = _dam_loss_chunk(0, frame_offsets.shape[0] - 1, *args,
+                                     _class_support(span_before, span_after, float(truncation)))
+    else:
+        grad_lead = np.zeros(1)
+        loss = _dam_loss(*args, grad_lead, _n_chunks(frame_offsets.shape[0] - 1))
+        lead = grad_lead[0]
+    result = (loss, pred, grad_before, grad_after, float(lead))
+    return result + (grad_weight,) if want_weight else result
+
+
+def train_cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
+                  target, *, power, targets, want_grad=True):
+    """Cohen-Massaro squared error, prediction and gradients (see :func:`._training._cm_loss`).
+
+    Returns (loss, pred (T, C), grad_log_alpha, grad_log_theta_back,
+    grad_log_theta_fwd, grad_offset), the gradients (K, C).
+    """
+    times, targets, alpha = _f64(times, 1), _f64(targets, 2), _f64(alpha, 2)
+    frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
+    mu = _f64(mu, 1)
+    _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
+    pred = np.empty_like(targets)
+    grads = [np.zeros_like(alpha) for _ in range(4)]
+    args = (times, frame_offsets, _i32(cls), mu, instance_offsets, alpha, _f64(theta_back, 2),
+            _f64(theta_fwd, 2), _f64(offset, 2), _f64(target, 2), float(power), targets, pred,
+            bool(want_grad), *grads)
+    if _serial(*targets.shape):
+        loss = _cm_loss_chunk(0, frame_offsets.shape[0] - 1, *args)
+    else:
+        loss = _cm_loss(*args, _n_chunks(frame_offsets.shape[0] - 1))
+    return (loss, pred, *grads)
+
+
+def train_cm_projected(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd,
+                       offset, *, power, ridge, targets, channel=None):
+    """The Cohen-Massaro projected objective (see :func:`._training._cm_projected`).
+
+    With *channel* = c only that channel is computed: the loss is channel
+    c's and only column c of the outputs is filled (channels are independent).
+
+    Returns (loss, pred (T, C), target (K, C), grad_log_alpha,
+    grad_log_theta_back, grad_log_theta_fwd, grad_offset), gradients (K, C).
+    Raises TrainingError when the targets' system is singular (ridge 0 and
+    a class no frame sees).
+    """
+    times, targets, alpha = _f64(times, 1), _f64(targets, 2), _f64(alpha, 2)
+    frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
+    mu = _f64(mu, 1)
+    _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
+    pred = np.empty_like(targets)
+    target = np.empty_like(alpha)
+    grads = [np.zeros_like(alpha) for _ in range(4)]
+    args = (times, frame_offsets, _i32(cls), mu, instance_offsets, alpha, _f64(theta_back, 2),
+            _f64(theta_fwd, 2), _f64(offset, 2), float(power), float(ridge), targets, pred, target, *grads)
+    if channel is not None and not 0 <= channel < alpha.shape[1]:
+        raise TrainingError(f"channel {channel!r} out of range")
+    try:  # the targets' Cholesky solve raises ValueError inside the kernel
+        if channel is not None:
+            return (_cm_channel(int(channel), *args), pred, target, *grads)
+        if _serial(*targets.shape):
+            loss = sum(_cm_channel(c, *args) for c in range(alpha.shape[1]))
+        else:
+            loss = _cm_projected(*args)
+    except ValueError as error:
+        raise TrainingError(f"Cohen-Massaro targets: {error} (use a ridge > 0)") from None
+    return (loss, pred, target, *grads)
+
+
+def train_mmm_loss(frame_offsets, labels, weights, means, precision, *, smoothing, order, targets,
+                   want_grad=True):
+    """MMM trajectories, squared error and gradients (see :func:`._training._mmm_loss`).
+
+    smoothing is lambda, one value or one per channel (C,).
+
+    Returns (loss, pred (T, C), grad_means (K, C), grad_log_precision (K, C)).
+    """
+    if order not in (1, 2):
+        raise TrainingError(f"difference order must be 1 or 2, got {order!r}")
+    frame_offsets = _i64(frame_offsets)
+    targets, means = _f64(targets, 2), _f64(means, 2)
+    smoothing = np.array(np.broadcast_to(np.asarray(smoothing, np.float64), (means.shape[1],)))
+    if frame_offsets[0] != 0 or frame_offsets[-1] != targets.shape[0] or np.any(np.diff(frame_offsets) < 0):
+        raise TrainingError("frame_offsets must rise from 0 to the number of frames")
+    pred = np.empty_like(targets)
+    grad_means = np.zeros_like(means)
+    grad_log_precision = np.zeros_like(means)
+    args = (frame_offsets, _i32(labels), _f64(weights, 1), means, _f64(precision, 2), smoothing, int(order),
+            targets, pred, bool(want_grad), grad_means, grad_log_precision)
+    if _serial(*targets.shape):
+        loss = _mmm_loss_chunk(0, frame_offsets.shape[0] - 1, *args)
+    else:
+        loss = _mmm_loss(*args, _n_chunks(frame_offsets.shape[0] - 1))
+    return loss, pred, grad_means, grad_log_precision
