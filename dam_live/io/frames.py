@@ -18,6 +18,7 @@ from typing import IO, Sequence
 import numpy as np
 
 from ..errors import DataError
+from .livelink import read_time_csv
 
 __all__ = ["frame_format_for", "write_frames", "read_frames_csv"]
 
@@ -89,6 +90,4 @@ def read_frames_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, tuple[str
     The reader is :func:`dam_live.io.livelink.read_time_csv` (one parser for
     every capture CSV); this name is the inverse of :func:`write_frames`.
     """
-    from .livelink import read_time_csv
-
     return read_time_csv(path)

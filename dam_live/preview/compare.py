@@ -38,7 +38,13 @@ import numpy as np
 
 from ..errors import ConfigError, DataError, TrainingError
 from ..io.capture import Utterance
+from ..io.dataset import find_pairs, load_utterance
 from ..model import DamModel
+from ..synth import frame_times
+from ..train import baselines as fits
+from ..train.evaluate import predict_offline, recorded_training_uids
+from ..train.fit import choose_classes, common_channels, fit_settings, pack_utterances
+from ..train.split import DEFAULT_TEST_FRACTION, hash_split, split_uids
 
 __all__ = [
     "AUDIO_SUFFIXES",
@@ -133,8 +139,6 @@ class Comparison:
 
     def resampled(self, fps: float) -> Comparison:
         """The sequences at ``times[0] + i / fps`` over the same span, linearly interpolated."""
-        from ..synth import frame_times
-
         if not (math.isfinite(fps) and fps > 0):
             raise ConfigError(f"fps must be a positive number, got {fps!r}")
         start, end = float(self.times[0]), float(self.times[-1])
@@ -171,8 +175,6 @@ class Comparison:
 
 def model_training_uids(model: DamModel) -> set[str]:
     """The utterance ids *model* records as its training data (empty if none)."""
-    from ..train.evaluate import recorded_training_uids
-
     return recorded_training_uids(model) or set()
 
 
@@ -212,8 +214,6 @@ def select_utterance(
         *uid* is training data of the model or the baseline, or every test
         utterance is.
     """
-    from ..train.split import DEFAULT_TEST_FRACTION, split_uids
-
     uids = list(dict.fromkeys(str(u) for u in uids))
     model_training, baseline_training = set(model_training), set(baseline_training)
     fraction = DEFAULT_TEST_FRACTION if test_fraction is None else test_fraction
@@ -242,8 +242,6 @@ def select_utterance(
 
 
 def _test_part(uids: Sequence[str], fraction: float) -> list[str]:
-    from ..train.split import hash_split
-
     return hash_split(uids, fraction=fraction)[1]
 
 
@@ -285,9 +283,6 @@ def fit_baseline(
 ) -> Any:
     """Fit the one baseline *name* on *train* with DAM's class rule
     (as :func:`dam_live.train.evaluate.fit_baselines` does for all four)."""
-    from ..train import baselines as fits
-    from ..train.fit import choose_classes, pack_utterances
-
     _check_name(name)
     channels = tuple(channels)
     if name == "mean_pose":
@@ -319,8 +314,6 @@ class _Source:
         if isinstance(data, (str, os.PathLike)) or (
             isinstance(data, (list, tuple)) and data and all(isinstance(d, (str, os.PathLike)) for d in data)
         ):
-            from ..io.dataset import find_pairs
-
             pairs, _ = find_pairs(data)
             for csv_path, textgrid_path in pairs:
                 self._pairs.setdefault(csv_path.stem, (csv_path, textgrid_path))
@@ -337,8 +330,6 @@ class _Source:
 
     def get(self, uid: str) -> Utterance:
         if uid not in self._loaded:
-            from ..io.dataset import load_utterance
-
             self._loaded[uid] = load_utterance(*self._pairs[uid])
         return self._loaded[uid]
 
@@ -414,10 +405,6 @@ def build_comparison(
     TrainingError
         The utterance was training data of the model or of the baseline.
     """
-    from ..train.evaluate import predict_offline
-    from ..train.fit import common_channels, fit_settings
-    from ..train.split import DEFAULT_TEST_FRACTION, split_uids
-
     say = log or (lambda line: None)
     _check_name(baseline)
     fraction = DEFAULT_TEST_FRACTION if test_fraction is None else test_fraction

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..model import DamModel
-from ..phonemes import PHONEMES, phoneme_to_oculus
+from ..phonemes import PHONEMES, VOWELS, phoneme_to_oculus
 
 __all__ = ["HANDSET_CHANNELS", "handset_model"]
 
@@ -58,8 +58,6 @@ def _expand(target: dict[str, float]) -> dict[str, float]:
 
 def handset_model(*, order: int = 2, sigma: float = 0.45) -> DamModel:
     """The hand-set model: 40 classes, constant animemes, sum form."""
-    from ..phonemes import VOWELS
-
     channels = HANDSET_CHANNELS
     coefficients = np.zeros((len(PHONEMES), order + 1, len(channels)))
     for k, phoneme in enumerate(PHONEMES):

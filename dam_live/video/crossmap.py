@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError, DataError
+from ..io.livelink import read_capture_csv
 
 __all__ = [
     "DEFAULT_AFFINE_WEIGHT",
@@ -356,8 +357,6 @@ def arkit_poses(
     DataError
         A key's capture is missing, or more than half a frame away in time.
     """
-    from ..io.livelink import read_capture_csv
-
     poses: dict[str, dict[str, float]] = {}
     for name, source in zip(names, sources):
         uid, when = source.get("uid"), source.get("time")

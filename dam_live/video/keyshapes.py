@@ -71,6 +71,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, DataError
+from ..io.textgrid import read_phones
 from .crossmap import crossmap, reconstruct, reconstruction_error, signal_names, solve_simplex
 from .track import INNER_LIP, LIP_LANDMARK_IDS, OUTER_LIP, read_track_csv
 
@@ -255,8 +256,6 @@ def frame_phonemes(frames: LipFrames, folders: Sequence[str | os.PathLike]) -> l
     list of (str or None), one per frame; None where the utterance has no
     TextGrid or the frame lies outside its phones.
     """
-    from ..io.textgrid import read_phones
-
     labels: list[str | None] = [None] * frames.n_frames
     missing = 0
     for u, uid in enumerate(frames.uids):

@@ -42,6 +42,9 @@ from ..io.capture import Utterance
 from ..io.dataset import load_dataset
 from ..io.textgrid import read_phones, write_textgrid
 from ..sources.align import Aligner, align
+from ..train.baselines import fit_mean_pose, fit_static
+from ..train.evaluate import evaluate, predict_offline, score_predictions
+from ..train.fit import choose_classes, fit_dam, fit_settings, pack_utterances
 from ..train.split import split_uids, split_utterances
 from .crossmap import (
     arkit_poses,
@@ -258,8 +261,6 @@ def from_videos(
     ------
     DataError, AlignError, TrackError, TrainingError
     """
-    from ..train.fit import fit_dam  # the training stage loads numba and scipy
-
     say = log or (lambda line: None)
     out = Path(out_dir)
     folders = {name: out / name for name in ("tracked", "audio", "aligned", "signals")}
@@ -392,8 +393,6 @@ def evaluate_on_landmarks(
         the counts), plus ``"reconstruction"`` (the cross-mapping error of
         *frames*).
     """
-    from ..train.evaluate import evaluate, predict_offline, score_predictions  # numba, scipy
-
     if baselines not in ("all", "floors"):
         raise ConfigError(f"baselines must be 'all' or 'floors', got {baselines!r}")
     utterances, weights = signal_utterances(frames, keys, textgrid_folders=textgrid_folders)
@@ -403,9 +402,6 @@ def evaluate_on_landmarks(
     if baselines == "all":
         report = evaluate(train, test, model=model, refit=refit, progress=progress, log=log)
     else:
-        from ..train.baselines import fit_mean_pose, fit_static
-        from ..train.fit import choose_classes, fit_dam, fit_settings, pack_utterances
-
         trained_on = set(((model.metadata or {}).get("training") or {}).get("utterances") or ())
         if not refit and trained_on & {u.uid for u in test}:
             raise TrainingError(
