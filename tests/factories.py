@@ -5,8 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from dam_live.events import PhonemeEvent
+from dam_live.io.capture import Utterance
 from dam_live.model import DamModel, default_fallbacks
 from dam_live.phonemes import PHONEMES
+
+#: The classes of the small models of the training tests: silence, an open
+#: vowel, a bilabial, a fricative and a rounded vowel.
+SMALL_CLASSES = ("sil", "AA", "B", "S", "UW")
 
 
 def random_model(
@@ -49,6 +54,75 @@ def random_model(
     if dominance != "gaussian":
         model = model.replace(dominance=dominance)
     return model.replace(hold_ends=True) if hold_ends else model
+
+
+def small_model(
+    rng: np.random.Generator | None,
+    channels,
+    *,
+    classes=SMALL_CLASSES,
+    order: int = 2,
+    scale: float = 0.2,
+    sigma_range: tuple[float, float] = (0.4, 1.2),
+    sigma_shape: str = "class",
+    **fields,
+) -> DamModel:
+    """A small model over *classes* and *channels* for the training tests.
+
+    Unless given in *fields*, the animeme coefficients are drawn from
+    N(0, *scale*) and then the spans from U(*sigma_range*), one per class
+    (``sigma_shape="class"``) or per class and channel (``"channel"``), in
+    that order from *rng*; the rest pose is 0.05, the truncation 3 spans,
+    the duration cap 0.3 s and the fallbacks the default ones. Any other
+    DamModel field can be given in *fields*.
+    """
+    classes, channels = tuple(classes), tuple(channels)
+    K, C = len(classes), len(channels)
+    if "coefficients" not in fields:
+        fields["coefficients"] = rng.normal(0.0, scale, (K, order + 1, C))
+    if "sigma" not in fields:
+        fields["sigma"] = rng.uniform(*sigma_range, (K, C) if sigma_shape == "channel" else K)
+    model_fields = dict(
+        rest_pose=np.full(C, 0.05), truncation=3.0, duration_cap=0.3, fallbacks=default_fallbacks(classes)
+    )
+    model_fields.update(fields)
+    return DamModel(channels=channels, classes=classes, order=order, **model_fields)
+
+
+def small_speech(
+    rng: np.random.Generator,
+    *,
+    phones: int,
+    classes=SMALL_CLASSES,
+    durations: tuple[float, float] = (0.06, 0.25),
+    edge: float = 0.25,
+) -> tuple[PhonemeEvent, ...]:
+    """*edge* s of silence, *phones* phonemes drawn from *classes* (after the
+    first, silence) with durations from U(*durations*), *edge* s of silence.
+    Each phoneme draws its duration, then its class."""
+    events = [PhonemeEvent("sil", 0.0, edge)]
+    t = edge
+    for _ in range(phones):
+        duration = float(rng.uniform(*durations))
+        events.append(PhonemeEvent(str(rng.choice(classes[1:])), t, t + duration))
+        t += duration
+    events.append(PhonemeEvent("sil", t, t + edge))
+    return tuple(events)
+
+
+def small_utterance(uid: str, events, channels, *, fps: float, values=None) -> Utterance:
+    """An utterance of *events* sampled at *fps* from 0 to the last event's end;
+    *values* is a model (its synthesis), a function of the times, or None (zeros)."""
+    from dam_live.synth import synthesize
+
+    times = np.arange(0.0, events[-1].end, 1.0 / fps)
+    if values is None:
+        frames = np.zeros((times.size, len(channels)))
+    elif isinstance(values, DamModel):
+        frames = synthesize(values, events, times)
+    else:
+        frames = values(times)
+    return Utterance(uid, tuple(events), times, frames, tuple(channels))
 
 
 def random_events(

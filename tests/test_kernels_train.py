@@ -7,10 +7,10 @@ import pytest
 
 from dam_live.errors import TrainingError
 from dam_live.kernels import training
-from dam_live.model import DamModel, default_fallbacks
 from dam_live.phonemes import PHONEMES
 from dam_live.reference import evaluate_reference
 from dam_live.timeline import Instances
+from factories import small_model
 
 K, C, M = 4, 3, 3
 
@@ -50,12 +50,10 @@ def _assert_matches_reference(pred, model, p):
 
 
 def _model(coef, rest, before, after, *, normalised, truncation):
-    classes = PHONEMES[:K]
-    return DamModel(
-        channels=tuple(f"c{i}" for i in range(C)), classes=classes, order=coef.shape[1] - 1,
-        coefficients=coef, sigma=before, sigma_after=after, rest_pose=rest, truncation=truncation,
-        output_form="normalised" if normalised else "sum", epsilon=1e-4, duration_cap=0.3,
-        fallbacks=default_fallbacks(classes),
+    return small_model(
+        None, [f"c{i}" for i in range(C)], classes=PHONEMES[:K], order=coef.shape[1] - 1, coefficients=coef,
+        sigma=before, sigma_after=after, rest_pose=rest, truncation=truncation,
+        output_form="normalised" if normalised else "sum", epsilon=1e-4,
     )
 
 

@@ -12,11 +12,10 @@ from PIL import Image
 
 from dam_live.cli import main
 from dam_live.errors import ConfigError, DataError, RenderError, TrainingError
-from dam_live.events import PhonemeEvent
 from dam_live.io.capture import Utterance
 from dam_live.io.livelink import write_livelink_csv
 from dam_live.io.textgrid import write_textgrid
-from dam_live.model import DamModel, default_fallbacks
+from dam_live.model import DamModel
 from dam_live.preview.compare import (
     Comparison,
     build_comparison,
@@ -29,9 +28,9 @@ from dam_live.preview.compare import (
 from dam_live.train.baselines import save_baselines
 from dam_live.train.evaluate import predict_offline
 from dam_live.train.split import split_uids
-from factories import probe_streams
+from factories import SMALL_CLASSES, probe_streams, small_model, small_speech, small_utterance
 
-CLASSES = ("sil", "AA", "B", "S", "UW")
+CLASSES = SMALL_CLASSES
 MODEL_CHANNELS = ("JawOpen", "MouthClose", "MouthPucker", "TongueOut")
 DATA_CHANNELS = ("EyeBlinkLeft", "JawOpen", "MouthClose", "MouthPucker")  # no TongueOut, an eye extra
 SHARED = ("JawOpen", "MouthClose", "MouthPucker")
@@ -41,26 +40,15 @@ LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 
 def _model(rng, *, training=None) -> DamModel:
-    K, C = len(CLASSES), len(MODEL_CHANNELS)
     metadata = {"training": {"utterances": list(training)}} if training is not None else {}
-    return DamModel(
-        channels=MODEL_CHANNELS, classes=CLASSES, order=2, coefficients=rng.normal(0, 0.2, (K, 3, C)),
-        sigma=rng.uniform(0.4, 1.2, K), rest_pose=np.full(C, 0.05), fallbacks=default_fallbacks(CLASSES),
-        truncation=3.0, duration_cap=0.3, metadata=metadata,
-    )  # fmt: skip
+    return small_model(rng, MODEL_CHANNELS, metadata=metadata)
 
 
 def _utterance(rng, uid: str, *, fps: float = 25.0) -> Utterance:
-    events = [PhonemeEvent("sil", 0.0, 0.3)]
-    t = 0.3
-    for _ in range(6):
-        d = float(rng.uniform(0.08, 0.2))
-        events.append(PhonemeEvent(str(rng.choice(CLASSES[1:])), t, t + d))
-        t += d
-    events.append(PhonemeEvent("sil", t, t + 0.3))
-    times = np.arange(0.0, t + 0.3, 1.0 / fps)
-    values = rng.uniform(0.0, 0.6, (times.size, len(DATA_CHANNELS)))
-    return Utterance(uid, tuple(events), times, values, DATA_CHANNELS)
+    events = small_speech(rng, phones=6, durations=(0.08, 0.2), edge=0.3)
+    return small_utterance(
+        uid, events, DATA_CHANNELS, fps=fps, values=lambda times: rng.uniform(0.0, 0.6, (times.size, len(DATA_CHANNELS)))
+    )
 
 
 @pytest.fixture

@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dam_live.events import PhonemeEvent
 from dam_live.io.capture import Utterance
 from dam_live.kernels.training import train_cm_loss
-from dam_live.model import DamModel, default_fallbacks
+from dam_live.model import default_fallbacks
 from dam_live.synth import synthesize
 from dam_live.timeline import instances_from_events
 from dam_live.train.baselines import (
@@ -19,8 +18,9 @@ from dam_live.train.baselines import (
     fit_mmm,
     fit_static,
 )
+from factories import SMALL_CLASSES, small_model, small_speech, small_utterance
 
-CLASSES = ("sil", "AA", "B", "S", "UW")
+CLASSES = SMALL_CLASSES
 CHANNELS = ("JawOpen", "MouthClose")
 K, C = len(CLASSES), len(CHANNELS)
 FALLBACKS = default_fallbacks(CLASSES)
@@ -28,18 +28,7 @@ FALLBACKS = default_fallbacks(CLASSES)
 
 def _skeletons(rng, n, *, phones=10, fps=25.0):
     """Utterances with events and times, values zero (to be generated)."""
-    out = []
-    for q in range(n):
-        events = [PhonemeEvent("sil", 0.0, 0.25)]
-        t = 0.25
-        for _ in range(phones):
-            duration = float(rng.uniform(0.06, 0.25))
-            events.append(PhonemeEvent(str(rng.choice(CLASSES[1:])), t, t + duration))
-            t += duration
-        events.append(PhonemeEvent("sil", t, t + 0.25))
-        times = np.arange(0.0, t + 0.25, 1.0 / fps)
-        out.append(Utterance(f"g{q:03d}", tuple(events), times, np.zeros((times.size, C)), CHANNELS))
-    return out
+    return [small_utterance(f"g{q:03d}", small_speech(rng, phones=phones), CHANNELS, fps=fps) for q in range(n)]
 
 
 def _generated(skeletons, model):
@@ -71,11 +60,10 @@ def test_cohen_massaro_is_dam_with_order_zero():
     c = 2, alpha = 1, no offset, theta = 1 / (2 sigma^2 dspan^2) per instance and
     targets rest + a_0 (models.md)."""
     rng = np.random.default_rng(3)
-    dam = DamModel(
-        channels=CHANNELS, classes=CLASSES, order=0, coefficients=rng.normal(0, 0.3, (K, 1, C)),
-        sigma=rng.uniform(0.3, 1.0, K), output_form="normalised", truncation=50.0, epsilon=1e-12,
-        duration_cap=0.3, rest_pose=rng.uniform(0, 0.2, C), fallbacks=FALLBACKS,
-    )
+    dam = small_model(
+        rng, CHANNELS, order=0, scale=0.3, sigma_range=(0.3, 1.0), output_form="normalised", truncation=50.0,
+        epsilon=1e-12,
+    ).replace(rest_pose=rng.uniform(0, 0.2, C))
     (utterance,) = _skeletons(rng, 1, fps=100.0)
     expected = synthesize(dam, utterance.events, utterance.times)
     inst = instances_from_events(dam, utterance.events)
@@ -112,10 +100,7 @@ def test_mmm_fits_its_own_data_and_picks_its_smoothing(rng):
 
 def test_mmm_refinement_improves_on_raw_frame_statistics(rng):
     """Data that is not MMM's own: the refined means beat the frame averages."""
-    dam = DamModel(
-        channels=CHANNELS, classes=CLASSES, order=2, coefficients=rng.normal(0, 0.2, (K, 3, C)),
-        sigma=rng.uniform(0.5, 1.2, K), rest_pose=np.full(C, 0.1), fallbacks=FALLBACKS,
-    )
+    dam = small_model(rng, CHANNELS, sigma_range=(0.5, 1.2), rest_pose=np.full(C, 0.1))
     train = [Utterance(u.uid, u.events, u.times, synthesize(dam, u.events, u.times), CHANNELS)
              for u in _skeletons(rng, 12)]
     fitted = fit_mmm(train, channels=CHANNELS, classes=CLASSES, orders=(2,), weightings=("none", "duration"),

@@ -8,9 +8,6 @@ import numpy as np
 import pytest
 
 from dam_live.errors import TrainingError
-from dam_live.events import PhonemeEvent
-from dam_live.io.capture import Utterance
-from dam_live.model import DamModel, default_fallbacks
 from dam_live.synth import synthesize
 from dam_live.train.evaluate import (
     DEFAULT_LOOKAHEAD,
@@ -23,35 +20,25 @@ from dam_live.train.evaluate import (
     public_report,
     score_predictions,
 )
+from factories import SMALL_CLASSES, small_model, small_speech, small_utterance
 
-CLASSES = ("sil", "AA", "B", "S", "UW")
+CLASSES = SMALL_CLASSES
 CHANNELS = ("JawOpen", "MouthClose", "MouthPucker", "MouthSmileLeft", "MouthSmileRight")
 
 
 def _model(rng, **changes):
-    K, C = len(CLASSES), len(CHANNELS)
-    fields = dict(
-        channels=CHANNELS, classes=CLASSES, order=2, coefficients=rng.normal(0, 0.2, (K, 3, C)),
-        sigma=rng.uniform(0.4, 1.2, K), rest_pose=np.full(C, 0.05), fallbacks=default_fallbacks(CLASSES),
-        truncation=3.0, duration_cap=0.3,
-    )
-    fields.update(changes)
-    return DamModel(**fields)
+    return small_model(rng, CHANNELS, **changes)
 
 
 def _utterances(rng, model, n, *, noise=0.01, prefix="u"):
     out = []
     for q in range(n):
-        events = [PhonemeEvent("sil", 0.0, 0.3)]
-        t = 0.3
-        for _ in range(8):
-            d = float(rng.uniform(0.06, 0.2))
-            events.append(PhonemeEvent(str(rng.choice(CLASSES[1:])), t, t + d))
-            t += d
-        events.append(PhonemeEvent("sil", t, t + 0.3))
-        times = np.arange(0.0, t + 0.3, 0.04)
-        values = synthesize(model, events, times) + rng.normal(0, noise, (times.size, len(CHANNELS)))
-        out.append(Utterance(f"{prefix}{q:03d}", tuple(events), times, values, CHANNELS))
+        events = small_speech(rng, phones=8, durations=(0.06, 0.2), edge=0.3)
+
+        def noisy(times, events=events):
+            return synthesize(model, events, times) + rng.normal(0, noise, (times.size, len(CHANNELS)))
+
+        out.append(small_utterance(f"{prefix}{q:03d}", events, CHANNELS, fps=25.0, values=noisy))
     return out
 
 
@@ -120,10 +107,8 @@ def test_evaluate_refuses_overlapping_or_seen_test_data(rng):
     seen = truth.replace(metadata={"training": {"utterances": [test[0].uid]}})
     with pytest.raises(TrainingError, match="trained on 1 of the test"):
         evaluate(train, test, model=seen)
-    other = DamModel(
-        channels=("EyeBlinkLeft",), classes=CLASSES, order=0, coefficients=np.zeros((len(CLASSES), 1, 1)),
-        sigma=np.ones(len(CLASSES)), fallbacks=default_fallbacks(CLASSES),
-    )
+    other = small_model(None, ("EyeBlinkLeft",), order=0, coefficients=np.zeros((len(CLASSES), 1, 1)),
+                        sigma=np.ones(len(CLASSES)))
     with pytest.raises(TrainingError, match="none of the model's channels"):
         evaluate(train, test, model=other)
 

@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 
 from dam_live.errors import TrainingError
-from dam_live.events import PhonemeEvent
 from dam_live.io.capture import Utterance
-from dam_live.model import DamModel, default_fallbacks, load_model
+from dam_live.model import DamModel, load_model
 from dam_live.synth import synthesize
 from dam_live.train.fit import (
     FIT_DEFAULTS,
@@ -20,38 +19,29 @@ from dam_live.train.fit import (
     pack_utterances,
     round_significant,
 )
+from factories import SMALL_CLASSES, small_model, small_speech, small_utterance
 
-CLASSES = ("sil", "AA", "B", "S", "UW")
+CLASSES = SMALL_CLASSES
 CHANNELS = ("JawOpen", "MouthClose", "MouthPucker")
 
 
 def _true_model(rng, *, form="sum", separate=False, per_channel=False, lead=0.0, order=2, weighted=False):
-    K, C = len(CLASSES), len(CHANNELS)
-    shape = (K, C) if per_channel else (K,)
-    model = DamModel(
-        channels=CHANNELS, classes=CLASSES, order=order,
-        coefficients=rng.normal(0, 0.3, (K, order + 1, C)),
-        sigma=rng.uniform(0.4, 1.0, shape),
-        sigma_after=rng.uniform(0.4, 1.0, shape) if separate else None,
-        output_form=form, truncation=4.0, duration_cap=0.3, lead=lead,
-        rest_pose=rng.uniform(0, 0.2, C), fallbacks=default_fallbacks(CLASSES),
+    model = small_model(
+        rng, CHANNELS, order=order, scale=0.3, sigma_range=(0.4, 1.0), sigma_shape="channel" if per_channel else "class",
+        output_form=form, truncation=4.0, lead=lead,
     )
-    return model.replace(weight=np.exp(rng.normal(0, 0.8, K))) if weighted else model
+    if separate:
+        model = model.replace(sigma_after=rng.uniform(0.4, 1.0, model.sigma.shape))
+    model = model.replace(rest_pose=rng.uniform(0, 0.2, len(CHANNELS)))
+    return model.replace(weight=np.exp(rng.normal(0, 0.8, len(CLASSES)))) if weighted else model
 
 
 def _utterances(rng, model, *, n=12, phones=12, fps=50.0):
-    out = []
-    for q in range(n):
-        events = [PhonemeEvent("sil", 0.0, 0.3)]
-        t = 0.3
-        for _ in range(phones):
-            duration = float(rng.uniform(0.05, 0.25))
-            events.append(PhonemeEvent(str(rng.choice(CLASSES[1:])), t, t + duration))
-            t += duration
-        events.append(PhonemeEvent("sil", t, t + 0.3))
-        times = np.arange(0.0, t + 0.3, 1.0 / fps)
-        out.append(Utterance(f"u{q:02d}", tuple(events), times, synthesize(model, events, times), CHANNELS))
-    return out
+    return [
+        small_utterance(f"u{q:02d}", small_speech(rng, phones=phones, durations=(0.05, 0.25), edge=0.3), CHANNELS,
+                        fps=fps, values=model)
+        for q in range(n)
+    ]
 
 
 def _fit(utterances, model, **settings):
