@@ -18,6 +18,7 @@ def test_bad_recipe_is_refused(tmp_path):
         measure_training_speed(data=tmp_path, recipe="fastest")
 
 
+@pytest.mark.slow  # fits models (training)
 def test_quick_measurement_on_the_shared_data(grid_dir):
     result = measure_training_speed(data=grid_dir, quick=True, recipe="cli", max_rounds=2)
     assert result["utterances"] == 100 and result["frames"] > 5000

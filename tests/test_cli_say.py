@@ -22,6 +22,7 @@ from dam_live.wire.frames import decode_audio_message
 
 pytestmark = [
     pytest.mark.network,
+    pytest.mark.slow,  # every test runs dam-live say as a subprocess
     pytest.mark.skipif(not espeak_available(), reason="libespeak-ng is not installed"),
 ]
 

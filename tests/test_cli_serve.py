@@ -72,6 +72,7 @@ async def speak_and_collect(url: str, *, stream: str | None = None, seconds: flo
     return frames, replies
 
 
+@pytest.mark.slow  # a subprocess
 def test_serve_on_an_ephemeral_port_then_sigint():
     vmc = VmcReceiver()
     proc = start("serve", "--ws", "127.0.0.1:0", "--vmc", f"127.0.0.1:{vmc.port}", "--lookahead", "0.05")
@@ -95,6 +96,7 @@ def test_serve_on_an_ephemeral_port_then_sigint():
     assert max(vmc.jaw) > 0.3
 
 
+@pytest.mark.slow  # a subprocess
 def test_serve_with_a_config_of_two_streams_then_sigterm(tmp_path):
     config = {
         "fps": 30,
@@ -124,6 +126,7 @@ def test_serve_with_a_config_of_two_streams_then_sigterm(tmp_path):
     assert all(w["JawOpen"] == pytest.approx(rest, abs=1e-4) for w in by_stream["alice"])  # alice said nothing
 
 
+@pytest.mark.slow  # a subprocess
 def test_serve_stdin_replies_on_stdout():
     lines = "\n".join([
         '{"type":"ping","id":"hello"}',
@@ -144,6 +147,7 @@ def test_serve_stdin_replies_on_stdout():
     assert b"ws://" not in err  # stdin given: no WebSocket server by default
 
 
+@pytest.mark.slow  # a subprocess
 def test_serve_bad_config_is_a_clean_error(tmp_path):
     path = tmp_path / "bad.json"
     path.write_text('{"streams": [{"name": "a", "outputs": [{"type": "smoke-signals"}]}]}')

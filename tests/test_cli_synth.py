@@ -42,6 +42,7 @@ def test_bad_input_is_an_error_not_a_traceback(tmp_path, capsys):
     assert "read as silence" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # a subprocess
 def test_python_dash_m_and_stdin():
     result = subprocess.run(
         [sys.executable, "-m", "dam_live", "synth", "--phonemes", "-", "--fps", "10"],

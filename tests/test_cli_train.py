@@ -58,6 +58,7 @@ def test_train_holdout_leaves_out_the_eval_test_split(grid_dir, tmp_path):
 
 
 @pytest.mark.data
+@pytest.mark.slow  # fits models (training)
 def test_eval_json_has_one_key_per_model(grid_dir, tmp_path, capsys):
     ids = GRID_IDS + ("bbas3a", "bbaszn", "bbaz4n", "bbaz5s", "bbaz6p", "bbaz7a")
     model_path = tmp_path / "m.json"

@@ -49,7 +49,7 @@ STARTUP_S = 180  # dam-live serve compiles its kernels first when the numba cach
 INTERIOR_RGB = np.array([46, 10, 16])
 INTERIOR_TOLERANCE = 28
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 if not CHROMIUM.exists():
     pytest.skip(f"{CHROMIUM} not found (apt-get install chromium)", allow_module_level=True)

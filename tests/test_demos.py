@@ -55,6 +55,7 @@ def test_every_demo_has_help_and_a_readme_line(name):
 
 
 @pytest.mark.network
+@pytest.mark.slow  # subprocesses
 def test_vmc_receiver_loopback_prints_frames_from_dam_live_say():
     espeak_or_skip()
     result = run_demo("vmc_receiver.py", "loopback", "--text", "Hello, mama.", "--no-audio", "--every", "1", timeout=180)

@@ -165,6 +165,7 @@ def test_kernel_args_are_made_once_per_model(rng):
     assert model.replace(sigma=model.sigma[:, 0]).kernel_args().shared_span
 
 
+@pytest.mark.slow  # a subprocess
 def test_importing_the_streaming_kernels_leaves_training_alone():
     code = "import sys, dam_live.kernels; print(sorted(m for m in sys.modules if 'training' in m))"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)

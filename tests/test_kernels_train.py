@@ -432,6 +432,7 @@ def test_packing_offsets_are_checked(rng):
         )
 
 
+@pytest.mark.slow  # compiles the parallel training kernels (half a minute without numba's cache)
 def test_parallel_kernels_agree_with_the_serial_path(rng, monkeypatch):
     p = _packed(rng, sizes=(6, 9, 4, 7, 5, 8, 3, 6, 5, 4))
     T = p["times"].size

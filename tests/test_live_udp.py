@@ -111,6 +111,7 @@ def test_vmc_vrm_frame_reaches_threading_server():
 
 @pytest.mark.network
 @pytest.mark.timeout(30)
+@pytest.mark.slow  # a subprocess (oscdump)
 @pytest.mark.skipif(shutil.which("oscdump") is None, reason="liblo-tools (oscdump) not installed")
 def test_vmc_bundle_reaches_liblo_oscdump():
     port = free_udp_port()

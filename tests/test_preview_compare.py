@@ -249,6 +249,7 @@ def _tiles(frame: np.ndarray, n: int = 3) -> list[np.ndarray]:
 
 
 @pytest.mark.gl
+@pytest.mark.slow  # fits a baseline on the shared data and renders
 def test_grid_compare_renders_three_moving_mouths(grid_dir, gl_mouth_box, tmp_path, capsys):
     out = tmp_path / "frames"
     args = ["preview", "--compare", str(grid_dir), "--baseline", "static", "--max-train", "20", "--headless",

@@ -68,6 +68,7 @@ def test_streaming_prediction_equals_offline_with_enough_lookahead(rng):
     np.testing.assert_allclose(live[0], offline[0], atol=0.5)
 
 
+@pytest.mark.slow  # fits models (training)
 def test_evaluate_end_to_end_on_generated_data(rng, tmp_path):
     truth = _model(rng)
     utterances = _utterances(rng, truth, 30)
@@ -129,6 +130,7 @@ def test_a_model_trained_on_the_split_training_part_is_scored_as_is(rng):
     )
 
 
+@pytest.mark.slow  # fits models (training)
 def test_baselines_file_is_written_then_reused_and_refitted_when_stale(rng, tmp_path):
     truth = _model(rng)
     utterances = _utterances(rng, truth, 24)
