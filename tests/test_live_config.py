@@ -16,6 +16,7 @@ from dam_live.live.config import (
     outputs_from_flags,
     parse_host_port,
 )
+from live_doubles import write_two_stream_config
 
 
 @pytest.mark.parametrize(
@@ -48,22 +49,10 @@ def test_loopback():
 
 
 def test_config_file_with_relative_paths(tmp_path):
-    (tmp_path / "rig").mkdir()
+    path = write_two_stream_config(
+        tmp_path, fps=30, lookahead=0.2, token="t", osc_in=":9100", limits={"max_clients": 3, "events_per_second": 50}
+    )
     mapping = tmp_path / "rig" / "map.json"
-    mapping.write_text(json.dumps({"targets": {"MouthOpen": {"JawOpen": 1.0}}}))
-    data = {
-        "fps": 30, "lookahead": 0.2, "ws": {"host": "127.0.0.1", "port": 0}, "token": "t", "osc_in": ":9100",
-        "limits": {"max_clients": 3, "events_per_second": 50},
-        "streams": [
-            {"name": "a", "retarget": "rig/map.json",
-             "outputs": [{"type": "vmc", "host": "127.0.0.1", "port": 39540, "bundled": False}, "ws"]},
-            {"name": "b", "retarget": "vrm1", "offset": -0.02,
-             "outputs": [{"type": "vrchat", "address": ":9001", "prefix": ""},
-                         {"type": "livelink", "address": "127.0.0.1:11112", "subject": "bee"}]},
-        ],
-    }
-    path = tmp_path / "serve.json"
-    path.write_text(json.dumps(data))
     config = load_config(path)
     assert (config.fps, config.lookahead, config.ws, config.token, config.osc_in) == (
         30.0, 0.2, ("127.0.0.1", 0), "t", ("127.0.0.1", 9100))

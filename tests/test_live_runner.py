@@ -9,7 +9,6 @@ in test_live_server.py.
 from __future__ import annotations
 
 import json
-import socket
 
 import numpy as np
 import pytest
@@ -36,20 +35,16 @@ from dam_live.wire.frames import encode_json_frame
 from dam_live.wire.livelink import LiveLinkEncoder
 from dam_live.wire.vmc import encode_blend_frame
 from dam_live.wire.vrchat import VRChatParameterEncoder
+from live_doubles import FPS, WORD, batch, forbid_sockets
 
 
 @pytest.fixture(autouse=True)
 def no_sockets(monkeypatch):
     """The core is sans-I/O: opening a socket fails the test."""
 
-    def refuse(*args, **kwargs):
-        raise AssertionError("the runner core opened a socket")
-
-    monkeypatch.setattr(socket, "socket", refuse)
+    forbid_sockets(monkeypatch, "the runner core")
 
 
-FPS = 60.0
-WORD = [("M", 0.10, 0.18), ("AA", 0.18, 0.38), ("P", 0.38, 0.46)]
 
 
 @pytest.fixture(scope="module")
@@ -70,15 +65,6 @@ def test_the_embedded_default_model_speaks_and_returns_to_its_rest_pose():
     rest = default.rest_pose[default.channels.index("JawOpen")]
     assert jaws.max() > rest + 0.15  # the jaw opens on the vowel
     assert jaws[-1] == pytest.approx(rest, abs=1e-3)  # and rests after the word
-
-
-def batch(events=WORD, *, stream=None, id=None, offset=0.0) -> str:
-    body = {"type": "phonemes", "phonemes": [{"phoneme": p, "start": s + offset, "end": e + offset} for p, s, e in events]}
-    if stream is not None:
-        body["stream"] = stream
-    if id is not None:
-        body["id"] = id
-    return json.dumps(body)
 
 
 def run_ticks(runner: LiveRunner, first: int, last: int, t0: float = 0.0, *, sinks=()) -> list:

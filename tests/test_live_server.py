@@ -39,24 +39,14 @@ from dam_live.wire.frames import decode_audio_message, decode_binary_frame
 from dam_live.wire.livelink import decode_livelink
 from dam_live.wire.osc import decode_packet
 from dam_live.wire.vmc import encode_blend_frame
+from live_doubles import FPS, RecordingServer, batch, forbid_sockets, write_two_stream_config
 
-FPS = 60.0
-WORD = [("M", 0.10, 0.18), ("AA", 0.18, 0.38), ("P", 0.38, 0.46)]
 
 
 @pytest.fixture(scope="module")
 def model():
     """The hand-set model (rest pose zero, full ARKit range), as in test_live_runner.py."""
     return handset_model()
-
-
-def batch(events=WORD, *, stream=None, id=None, offset=0.0) -> str:
-    body = {"type": "phonemes", "phonemes": [{"phoneme": p, "start": s + offset, "end": e + offset} for p, s, e in events]}
-    if stream is not None:
-        body["stream"] = stream
-    if id is not None:
-        body["id"] = id
-    return json.dumps(body)
 
 
 def run_ticks(server: LiveServer, first: int, last: int, t0: float = 0.0) -> None:
@@ -72,38 +62,10 @@ def jaw(output: CollectingOutput, stream: str | None = None) -> np.ndarray:
 
 @pytest.fixture
 def no_sockets(monkeypatch):
-    def refuse(*args, **kwargs):
-        raise AssertionError("a socket was opened")
-
-    monkeypatch.setattr(socket, "socket", refuse)
+    forbid_sockets(monkeypatch, "the driver")
 
 
 # -- delivery to stand-in transports (no sockets) ---------------------------------------------------
-class RecordingServer:
-    """Stands in for the FrameServer: records what the driver hands it."""
-
-    def __init__(self, formats=("json",)):
-        self.formats = set(formats)
-        self.published: list[tuple] = []
-        self.messages: list[str] = []
-
-    def formats_in_use(self):
-        return self.formats
-
-    def publish(self, *, json_text=None, binary=None):
-        self.published.append((json_text, binary))
-
-    def set_channels_message(self, text):
-        self.messages.append(text)
-
-    def broadcast_message(self, text):
-        self.messages.append(text)
-        return 1
-
-    def stats(self):
-        return {}
-
-
 def test_ws_binary_frame_for_one_stream(model, no_sockets):
     server = RecordingServer(formats=("json", "binary"))
     runner = LiveRunner([StreamSpec("main", model, outputs=[WebSocketOutput()])], t0=0.0)
@@ -194,21 +156,7 @@ def test_the_transport_counters_appear_in_the_runner_stats(model, no_sockets):
 
 # -- building a server from a config -----------------------------------------------------------------
 def test_config_file_streams_become_specs(tmp_path):
-    (tmp_path / "rig").mkdir()
-    (tmp_path / "rig" / "map.json").write_text(json.dumps({"targets": {"MouthOpen": {"JawOpen": 1.0}}}))
-    data = {
-        "ws": {"host": "127.0.0.1", "port": 0},
-        "streams": [
-            {"name": "a", "retarget": "rig/map.json",
-             "outputs": [{"type": "vmc", "host": "127.0.0.1", "port": 39540, "bundled": False}, "ws"]},
-            {"name": "b", "retarget": "vrm1", "offset": -0.02,
-             "outputs": [{"type": "vrchat", "address": ":9001", "prefix": ""},
-                         {"type": "livelink", "address": "127.0.0.1:11112", "subject": "bee"}]},
-        ],
-    }
-    path = tmp_path / "serve.json"
-    path.write_text(json.dumps(data))
-    config = load_config(path)
+    config = load_config(write_two_stream_config(tmp_path))
     ws = WebSocketOutput()
     specs = build_stream_specs(config, ws_output=ws)
     assert specs[0].model is specs[1].model  # both "default": one bank

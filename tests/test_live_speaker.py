@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,22 +16,15 @@ from dam_live.live.runner import LiveRunner, StreamSpec
 from dam_live.live.server import LiveServer
 from dam_live.live.speaker import Speaker
 from dam_live.train.handset import handset_model
+from live_doubles import FPS, RecordingServer, forbid_sockets
 
-FPS = 60.0
 T0 = 100.0
 
 
 @pytest.fixture(autouse=True)
 def no_sockets(monkeypatch):
     """Opening a socket fails the test; wrapping an existing one (the event loop's self-pipe) is allowed."""
-
-    class Guarded(socket.socket):
-        def __init__(self, family=-1, type=-1, proto=-1, fileno=None):
-            if fileno is None:
-                raise AssertionError("the speaker opened a socket")
-            super().__init__(family, type, proto, fileno)
-
-    monkeypatch.setattr(socket, "socket", Guarded)
+    forbid_sockets(monkeypatch, "the speaker", allow_wrapping=True)
 
 
 @pytest.fixture(scope="module")
@@ -55,45 +47,10 @@ def speech(seconds: float = 1.0) -> Speech:
     return Speech(events, np.arange(int(8000 * seconds), dtype=np.int16), 8000, seconds)
 
 
-class FakeWs:
-    """Stands in for the FrameServer: records what it is handed; *formats* says whether a client is there."""
-
-    url = "ws://fake/"
-
-    def __init__(self, formats=("json",)):
-        self.formats = set(formats)
-        self.published: list = []
-        self.messages: list[str] = []
-        self.on_message = None
-        self.started = self.stopped = False
-
-    async def start(self):
-        self.started = True
-
-    async def stop(self):
-        self.stopped = True
-
-    def formats_in_use(self):
-        return self.formats
-
-    def publish(self, *, json_text=None, binary=None):
-        self.published.append(json_text)
-
-    def set_channels_message(self, text):
-        self.messages.append(text)
-
-    def broadcast_message(self, text):
-        self.messages.append(text)
-        return 1
-
-    def stats(self):
-        return {}
-
-
 class Rig:
-    """A runner, a LiveServer with a FakeWs and a Speaker, all on one ManualClock."""
+    """A runner, a LiveServer with a RecordingServer and a Speaker, all on one ManualClock."""
 
-    def __init__(self, model, utterance: Speech, *, ws: FakeWs | None = None, **options):
+    def __init__(self, model, utterance: Speech, *, ws: RecordingServer | None = None, **options):
         self.clock = ManualClock(T0)
         self.log: list[str] = []
         self.played: list[float] = []
@@ -140,7 +97,7 @@ class Rig:
 
 def test_phonemes_stream_ahead_and_the_audio_is_synced(model):
     utterance = speech(1.0)
-    rig = Rig(model, utterance, ws=FakeWs(), ws_audio=True, local_audio=True, horizon=0.5)
+    rig = Rig(model, utterance, ws=RecordingServer(), ws_audio=True, local_audio=True, horizon=0.5)
     assert rig.run() is True
     speaker, runner = rig.speaker, rig.runner
     assert speaker.start == pytest.approx(0.05) and not speaker.interrupted
@@ -168,7 +125,7 @@ def test_phonemes_stream_ahead_and_the_audio_is_synced(model):
 
 
 def test_ctrl_c_is_a_barge_in_then_the_server_stops(model):
-    rig = Rig(model, speech(3.0), ws=FakeWs(), ws_audio=True, local_audio=True)
+    rig = Rig(model, speech(3.0), ws=RecordingServer(), ws_audio=True, local_audio=True)
     signalled = []
 
     def at(t):
@@ -217,7 +174,7 @@ def test_a_clients_interrupt_is_a_barge_in_too(model):
 
 
 def test_waits_for_a_client_then_speaks_anyway(model):
-    rig = Rig(model, speech(0.5), ws=FakeWs(formats=()))
+    rig = Rig(model, speech(0.5), ws=RecordingServer(formats=()))
     assert rig.run(wait_client=0.5) is True
     assert rig.log[:3] == ["frames on ws://fake/", "no client connected; speaking anyway",
                            f"utterance starts at stream time {rig.speaker.start:.6f} s"]  # fmt: skip
@@ -225,7 +182,7 @@ def test_waits_for_a_client_then_speaks_anyway(model):
 
 
 def test_a_barge_in_while_waiting_for_a_client_says_nothing(model):
-    rig = Rig(model, speech(0.5), ws=FakeWs(formats=()))
+    rig = Rig(model, speech(0.5), ws=RecordingServer(formats=()))
 
     def at(t):
         if t >= 0.2 and not rig.speaker.interrupted:
