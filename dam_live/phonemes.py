@@ -68,7 +68,7 @@ _CANONICAL_SET = frozenset(PHONEMES)
 # maps to two (a rhotic vowel written as one symbol) splits its time.
 _IPA: dict[str, tuple[str, ...]] = {
     # diphthongs and affricates (checked before their parts)
-    "aɪ": ("AY",), "aɪ": ("AY",), "ɑɪ": ("AY",), "ʌɪ": ("AY",),
+    "aɪ": ("AY",), "ɑɪ": ("AY",), "ʌɪ": ("AY",),
     "aʊ": ("AW",), "ɑʊ": ("AW",), "æʊ": ("AW",),
     "eɪ": ("EY",), "ɛɪ": ("EY",), "ej": ("EY",),
     "oʊ": ("OW",), "əʊ": ("OW",), "ɔʊ": ("OW",), "ow": ("OW",),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dam_live.errors import ModelError
-from dam_live.model import DamModel, default_fallbacks, default_model_path, load_default_model, load_model
+from dam_live.model import default_fallbacks, default_model_path, load_default_model, load_model
 from dam_live.phonemes import PHONEMES
 from factories import random_model
 

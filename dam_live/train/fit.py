@@ -47,7 +47,7 @@ from ..errors import TrainingError
 from ..io.capture import Utterance
 from ..kernels.training import cholesky_solve, train_dam_gram, train_dam_loss
 from ..model import OUTPUT_FORMS, DamModel, default_fallbacks
-from ..phonemes import PHONEMES, SILENCE
+from ..phonemes import PHONEMES
 from ..timeline import instances_from_segments, resolve_segments
 from .channels import resolve_channels
 
