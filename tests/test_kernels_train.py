@@ -345,7 +345,7 @@ def test_cohen_massaro_projected_solves_targets_and_keeps_gradients(rng):
             unit[k] = 1.0
             phi[:, k] = _cm_reference(p, alpha, theta_back, theta_fwd, offset, unit, 1.0)[:, c]
         expected = np.linalg.solve(phi.T @ phi + ridge * np.eye(K), phi.T @ y[:, c])
-        # weights below dam_live.kernels._training._CM_WEIGHT_CUT (1e-7) are left out of the normal equations
+        # weights below dam_live.kernels._baselines._CM_WEIGHT_CUT (1e-7) are left out of the normal equations
         np.testing.assert_allclose(target[:, c], expected, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(pred, _cm_reference(p, alpha, theta_back, theta_fwd, offset, target, 1.0), atol=1e-12)
     assert loss == pytest.approx(float(np.sum((pred - y) ** 2) + ridge * np.sum(target**2)), rel=1e-10)

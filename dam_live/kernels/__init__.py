@@ -9,7 +9,8 @@ Modules (private ones start with an underscore; numba code only there)::
                           (train_dam_gram, train_dam_loss, train_cm_loss,
                           train_cm_projected, train_mmm_loss, cholesky_solve)
     kernels/_streaming.py the evaluation kernels: explicit signatures, cache=True
-    kernels/_training.py  the training kernels: compiled lazily, cache=True
+    kernels/_training.py  the DAM training kernels: compiled lazily, cache=True
+    kernels/_baselines.py the Cohen-Massaro and MMM training kernels (likewise)
     kernels/_shared.py    the @njit(inline="always") helpers both inline
 
 Two conventions, kept apart:

@@ -1,13 +1,13 @@
 """The ``@njit(inline="always")`` helpers of the kernels.
 
-Inlined into the kernels of :mod:`._streaming` and :mod:`._training` at
+Inlined into the kernels of :mod:`._streaming`, :mod:`._training` and :mod:`._baselines` at
 their compilation (never called from Python): the dominance shape (both
 families), the interrupt fade, one instance's animeme accumulation and the
 frame's output form (streaming), and the Cohen-Massaro exponent (training).
 
 numba's on-disk cache follows the file of each cached kernel, not the files
 of what it inlines: after editing this module, touch ``_streaming.py`` and
-``_training.py`` (or delete their ``__pycache__``) so the cached kernels
+``_training.py`` and ``_baselines.py`` (or delete their ``__pycache__``) so the cached kernels
 are compiled again.
 """
 

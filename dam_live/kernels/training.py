@@ -2,7 +2,7 @@
 
 Each function checks and converts its inputs (float64 / int32 / int64,
 C-contiguous, writable), allocates the outputs and runs the private kernel
-of :mod:`._training`, serially on small inputs and in a fixed number of
+of :mod:`._training` (DAM) and :mod:`._baselines` (Cohen-Massaro, MMM), serially on small inputs and in a fixed number of
 parallel chunks on large ones (bit-identical either way up to summation
 order; see ``tests/test_kernels_train.py``). Bad inputs and singular
 systems raise :class:`~dam_live.errors.TrainingError`.
@@ -16,20 +16,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import TrainingError
-from ._training import (
-    _cholesky_solve,
-    _class_support,
-    _cm_channel,
-    _cm_loss,
-    _cm_loss_chunk,
-    _cm_projected,
-    _dam_gram,
-    _dam_gram_chunk,
-    _dam_loss,
-    _dam_loss_chunk,
-    _mmm_loss,
-    _mmm_loss_chunk,
-)
+from ._baselines import _cm_channel, _cm_loss, _cm_loss_chunk, _cm_projected, _mmm_loss, _mmm_loss_chunk
+from ._training import _cholesky_solve, _class_support, _dam_gram, _dam_gram_chunk, _dam_loss, _dam_loss_chunk
 
 __all__ = [
     "cholesky_solve",
@@ -178,7 +166,7 @@ def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
 
 def train_cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
                   target, *, power, targets, want_grad=True):
-    """Cohen-Massaro squared error, prediction and gradients (see :func:`._training._cm_loss`).
+    """Cohen-Massaro squared error, prediction and gradients (see :func:`._baselines._cm_loss`).
 
     Returns (loss, pred (T, C), grad_log_alpha, grad_log_theta_back,
     grad_log_theta_fwd, grad_offset), the gradients (K, C).
@@ -201,7 +189,7 @@ def train_cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_
 
 def train_cm_projected(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd,
                        offset, *, power, ridge, targets, channel=None):
-    """The Cohen-Massaro projected objective (see :func:`._training._cm_projected`).
+    """The Cohen-Massaro projected objective (see :func:`._baselines._cm_projected`).
 
     With *channel* = c only that channel is computed: the loss is channel
     c's and only column c of the outputs is filled (channels are independent).
@@ -236,7 +224,7 @@ def train_cm_projected(times, frame_offsets, cls, mu, instance_offsets, alpha, t
 
 def train_mmm_loss(frame_offsets, labels, weights, means, precision, *, smoothing, order, targets,
                    want_grad=True):
-    """MMM trajectories, squared error and gradients (see :func:`._training._mmm_loss`).
+    """MMM trajectories, squared error and gradients (see :func:`._baselines._mmm_loss`).
 
     smoothing is lambda, one value or one per channel (C,).
 
