@@ -180,3 +180,30 @@ def write_pcm_wav(path, samples, rate: int, width: int = 2) -> None:
         handle.setsampwidth(width)
         handle.setframerate(rate)
         handle.writeframes(raw)
+
+
+def random_packed(rng, sizes=(6, 9, 1), step=0.02, *, n_classes=4):
+    """Random utterances packed as the training kernels take them (*sizes*: instances per utterance)."""
+    mus, durs, times, fo, io = [], [], [], [0], [0]
+    for n in sizes:
+        d = rng.uniform(0.03, 0.45, n)
+        ends = np.cumsum(d)
+        mus.append(ends - d / 2)
+        durs.append(d)
+        t = np.arange(0.0, ends[-1] + 0.1, step)
+        times.append(t)
+        fo.append(fo[-1] + t.size)
+        io.append(io[-1] + n)
+    mu, dur = np.concatenate(mus), np.concatenate(durs)
+    return dict(
+        times=np.concatenate(times), frame_offsets=np.array(fo), instance_offsets=np.array(io),
+        mu=mu, dur=dur, dspan=np.minimum(dur, 0.3), cls=rng.integers(0, n_classes, mu.size).astype(np.int32),
+    )
+
+
+def packed_slices(p):
+    """(frames, instances) slices of each utterance of a packed dict (see :func:`random_packed`)."""
+    for q in range(len(p["frame_offsets"]) - 1):
+        f = slice(p["frame_offsets"][q], p["frame_offsets"][q + 1])
+        j = slice(p["instance_offsets"][q], p["instance_offsets"][q + 1])
+        yield f, j

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dam_live.io.capture import Utterance
-from dam_live.kernels.training import train_cm_loss
+from dam_live.kernels.baselines import train_cm_loss
 from dam_live.model import default_fallbacks
 from dam_live.synth import synthesize
 from dam_live.timeline import instances_from_events

@@ -5,9 +5,10 @@ Modules (private ones start with an underscore; numba code only there)::
     kernels/__init__.py   this map; re-exports the streaming wrappers
     kernels/streaming.py  public wrappers of the evaluation kernels
                           (evaluate_block, evaluate_streams) and warm_up()
-    kernels/training.py   public wrappers of the training kernels
-                          (train_dam_gram, train_dam_loss, train_cm_loss,
-                          train_cm_projected, train_mmm_loss, cholesky_solve)
+    kernels/training.py   public wrappers of the DAM training kernels
+                          (train_dam_gram, train_dam_loss, cholesky_solve)
+    kernels/baselines.py  public wrappers of the baselines' training kernels
+                          (train_cm_loss, train_cm_projected, train_mmm_loss)
     kernels/_streaming.py the evaluation kernels: explicit signatures, cache=True
     kernels/_training.py  the DAM training kernels: compiled lazily, cache=True
     kernels/_baselines.py the Cohen-Massaro and MMM training kernels (likewise)

@@ -1,8 +1,10 @@
-"""Public wrappers of the training kernels: validation and output allocation.
+"""Public wrappers of the DAM training kernels: validation and output allocation.
+
+The baselines' wrappers (Cohen-Massaro, MMM) are in :mod:`.baselines`.
 
 Each function checks and converts its inputs (float64 / int32 / int64,
 C-contiguous, writable), allocates the outputs and runs the private kernel
-of :mod:`._training` (DAM) and :mod:`._baselines` (Cohen-Massaro, MMM), serially on small inputs and in a fixed number of
+of :mod:`._training`, serially on small inputs and in a fixed number of
 parallel chunks on large ones (bit-identical either way up to summation
 order; see ``tests/test_kernels_train.py``). Bad inputs and singular
 systems raise :class:`~dam_live.errors.TrainingError`.
@@ -16,16 +18,12 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import TrainingError
-from ._baselines import _cm_channel, _cm_loss, _cm_loss_chunk, _cm_projected, _mmm_loss, _mmm_loss_chunk
 from ._training import _cholesky_solve, _class_support, _dam_gram, _dam_gram_chunk, _dam_loss, _dam_loss_chunk
 
 __all__ = [
     "cholesky_solve",
     "train_dam_gram",
     "train_dam_loss",
-    "train_cm_loss",
-    "train_cm_projected",
-    "train_mmm_loss",
 ]
 
 #: Utterance chunks of the parallel training kernels. Fixed (not the thread
@@ -162,88 +160,3 @@ def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
         lead = grad_lead[0]
     result = (loss, pred, grad_before, grad_after, float(lead))
     return result + (grad_weight,) if want_weight else result
-
-
-def train_cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
-                  target, *, power, targets, want_grad=True):
-    """Cohen-Massaro squared error, prediction and gradients (see :func:`._baselines._cm_loss`).
-
-    Returns (loss, pred (T, C), grad_log_alpha, grad_log_theta_back,
-    grad_log_theta_fwd, grad_offset), the gradients (K, C).
-    """
-    times, targets, alpha = _f64(times, 1), _f64(targets, 2), _f64(alpha, 2)
-    frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
-    mu = _f64(mu, 1)
-    _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
-    pred = np.empty_like(targets)
-    grads = [np.zeros_like(alpha) for _ in range(4)]
-    args = (times, frame_offsets, _i32(cls), mu, instance_offsets, alpha, _f64(theta_back, 2),
-            _f64(theta_fwd, 2), _f64(offset, 2), _f64(target, 2), float(power), targets, pred,
-            bool(want_grad), *grads)
-    if _serial(*targets.shape):
-        loss = _cm_loss_chunk(0, frame_offsets.shape[0] - 1, *args)
-    else:
-        loss = _cm_loss(*args, _n_chunks(frame_offsets.shape[0] - 1))
-    return (loss, pred, *grads)
-
-
-def train_cm_projected(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd,
-                       offset, *, power, ridge, targets, channel=None):
-    """The Cohen-Massaro projected objective (see :func:`._baselines._cm_projected`).
-
-    With *channel* = c only that channel is computed: the loss is channel
-    c's and only column c of the outputs is filled (channels are independent).
-
-    Returns (loss, pred (T, C), target (K, C), grad_log_alpha,
-    grad_log_theta_back, grad_log_theta_fwd, grad_offset), gradients (K, C).
-    Raises TrainingError when the targets' system is singular (ridge 0 and
-    a class no frame sees).
-    """
-    times, targets, alpha = _f64(times, 1), _f64(targets, 2), _f64(alpha, 2)
-    frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
-    mu = _f64(mu, 1)
-    _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
-    pred = np.empty_like(targets)
-    target = np.empty_like(alpha)
-    grads = [np.zeros_like(alpha) for _ in range(4)]
-    args = (times, frame_offsets, _i32(cls), mu, instance_offsets, alpha, _f64(theta_back, 2),
-            _f64(theta_fwd, 2), _f64(offset, 2), float(power), float(ridge), targets, pred, target, *grads)
-    if channel is not None and not 0 <= channel < alpha.shape[1]:
-        raise TrainingError(f"channel {channel!r} out of range")
-    try:  # the targets' Cholesky solve raises ValueError inside the kernel
-        if channel is not None:
-            return (_cm_channel(int(channel), *args), pred, target, *grads)
-        if _serial(*targets.shape):
-            loss = sum(_cm_channel(c, *args) for c in range(alpha.shape[1]))
-        else:
-            loss = _cm_projected(*args)
-    except ValueError as error:
-        raise TrainingError(f"Cohen-Massaro targets: {error} (use a ridge > 0)") from None
-    return (loss, pred, target, *grads)
-
-
-def train_mmm_loss(frame_offsets, labels, weights, means, precision, *, smoothing, order, targets,
-                   want_grad=True):
-    """MMM trajectories, squared error and gradients (see :func:`._baselines._mmm_loss`).
-
-    smoothing is lambda, one value or one per channel (C,).
-
-    Returns (loss, pred (T, C), grad_means (K, C), grad_log_precision (K, C)).
-    """
-    if order not in (1, 2):
-        raise TrainingError(f"difference order must be 1 or 2, got {order!r}")
-    frame_offsets = _i64(frame_offsets)
-    targets, means = _f64(targets, 2), _f64(means, 2)
-    smoothing = np.array(np.broadcast_to(np.asarray(smoothing, np.float64), (means.shape[1],)))
-    if frame_offsets[0] != 0 or frame_offsets[-1] != targets.shape[0] or np.any(np.diff(frame_offsets) < 0):
-        raise TrainingError("frame_offsets must rise from 0 to the number of frames")
-    pred = np.empty_like(targets)
-    grad_means = np.zeros_like(means)
-    grad_log_precision = np.zeros_like(means)
-    args = (frame_offsets, _i32(labels), _f64(weights, 1), means, _f64(precision, 2), smoothing, int(order),
-            targets, pred, bool(want_grad), grad_means, grad_log_precision)
-    if _serial(*targets.shape):
-        loss = _mmm_loss_chunk(0, frame_offsets.shape[0] - 1, *args)
-    else:
-        loss = _mmm_loss(*args, _n_chunks(frame_offsets.shape[0] - 1))
-    return loss, pred, grad_means, grad_log_precision

@@ -39,7 +39,7 @@ import numpy as np
 
 from ..errors import TrainingError
 from ..io.capture import Utterance
-from ..kernels.training import train_cm_loss, train_cm_projected, train_mmm_loss
+from ..kernels.baselines import train_cm_loss, train_cm_projected, train_mmm_loss
 from ..model import default_fallbacks
 from .channels import resolve_channels
 from .fit import Packed, choose_classes, class_table, common_channels, pack_utterances
