@@ -12,8 +12,12 @@ A model file is JSON, human-readable and versioned. Format version 1::
       "sigma": [...K] or [[...C], ...K],                  # span of each class
       "sigma_after": null | same shape as sigma,          # carry-over span (optional)
       "weight": absent | [...K] or [[...C], ...K],         # dominance weight (optional)
-      "hold_ends": absent | true,                         # clamp u to [-1/2, 1/2] (optional)
+      "offset": absent | [...K] or [[...C], ...K],         # dominance centre offset, s (optional)
+      "hold_ends": absent | true | h,                     # clamp u to [-1/2, 1/2] or [-h, h] (optional)
       "dominance": absent | "gaussian" | "exponential",   # dominance shape (optional)
+      "power": absent | p | [...K],                       # dominance shape exponent (optional)
+      "taper": absent | true,                             # dominances reach 0 at the truncation (optional)
+      "duration_exponent": absent | beta,                 # how spans scale with duration (optional)
       "output_form": "sum" | "normalised",
       "truncation": 3.0,                                  # K_trunc, in spans
       "duration_cap": 0.3,                                # seconds
@@ -40,13 +44,32 @@ where the dominances thin out (before the first phoneme of an utterance,
 after the last); a tiny epsilon holds the nearest animeme until its
 truncation instead.
 
-With ``dominance = "exponential"`` D(t) = weight[k] * exp(-|t - mu| /
-(sigma * dspan)) instead: Cohen-Massaro's shape (heavier tails; it needs a
-larger truncation, 8 spans leave exp(-8) = 3e-4 at the edge).
+The general dominance (every field below optional; absent, it is the
+paper's Gaussian above)::
 
-With ``hold_ends`` the animeme is evaluated at u clamped to [-1/2, 1/2]: it
-holds its end values outside its phoneme instead of extrapolating the
-polynomial into the neighbours' time.
+    tau    = t - mu - offset[k]                            centre offset, seconds
+    s      = sigma[k] * dspan  (sigma_after[k] for tau > 0)
+    dspan  = cap * (min(d, cap) / cap) ** duration_exponent
+    g(x)   = exp(-x**p / p),  x = |tau| / s,  p = power[k]
+    D(t)   = weight[k] * g(x)                              x <= truncation, else 0
+    taper: D(t) = weight[k] * (g(x) - g(T)) / (1 - g(T))   x < T = truncation, else 0
+
+p = 2 is the Gaussian, p = 1 Cohen-Massaro's exponential (``dominance =
+"exponential"`` is the same as ``power = 1``; heavier tails, it needs a
+larger truncation: 8 spans leave exp(-8) = 3e-4 at the edge). With
+``taper`` every dominance falls continuously to zero at its truncation,
+so no frame jumps where an instance stops counting. ``duration_exponent``
+1 (the default) is DAM's span proportional to the capped duration; 0 makes
+every span ``sigma * duration_cap`` seconds whatever the duration, as
+Cohen-Massaro's rates are: with M = 0, p = 1, exponent 0, the normalised
+form, a large truncation and a small epsilon this model *is*
+Cohen-Massaro (``../shared/reference/models.md``). ``offset`` moves a
+dominance's centre (positive: later), not the animeme's time.
+
+With ``hold_ends`` the animeme is evaluated at u clamped to [-1/2, 1/2]
+(``true``) or to [-h, h] (a number h): it holds its end values outside its
+phoneme, or just past it, instead of extrapolating the polynomial into the
+neighbours' time.
 
 ``weight`` is the seed's "weighted Gaussian dominance": how strongly a class
 holds the mouth against its neighbours (1 when absent). It only matters in
@@ -81,6 +104,8 @@ __all__ = [
     "FORMAT_VERSION",
     "OUTPUT_FORMS",
     "DOMINANCE_SHAPES",
+    "POWER_BOUNDS",
+    "MAX_OFFSET",
     "DEFAULT_MEAN_DURATION",
     "DamModel",
     "KernelArgs",
@@ -94,6 +119,10 @@ FORMAT_NAME = "dam_live.model"
 FORMAT_VERSION = 1
 OUTPUT_FORMS = ("sum", "normalised")
 DOMINANCE_SHAPES = ("gaussian", "exponential")
+#: Allowed dominance shape exponents p (exp(-x**p / p)).
+POWER_BOUNDS = (0.5, 4.0)
+#: Largest dominance centre offset, seconds.
+MAX_OFFSET = 0.5
 #: Duration used for a phoneme with no mean duration in the model (seconds).
 DEFAULT_MEAN_DURATION = 0.08
 _DEFAULT_MODEL_FILE = "default.json"
@@ -113,16 +142,19 @@ class KernelArgs(NamedTuple):
     """
 
     coef: np.ndarray  # [shape=(K, M+1, C)]
-    span_before: np.ndarray  # [shape=(K, C)], sigma for t <= mu
-    span_after: np.ndarray  # [shape=(K, C)], sigma for t > mu
+    span_before: np.ndarray  # [shape=(K, C)], sigma for tau <= 0
+    span_after: np.ndarray  # [shape=(K, C)], sigma for tau > 0
     weight: np.ndarray  # [shape=(K, C)], dominance weights
+    offset: np.ndarray  # [shape=(K, C)], seconds, dominance centre offsets
+    power: np.ndarray  # [shape=(K,)], dominance shape exponents p
+    cut: np.ndarray  # [shape=(K,)], g(truncation) subtracted by the taper (0: no taper)
+    scale: np.ndarray  # [shape=(K,)], 1 / (1 - cut)
     truncation: float  # spans
     epsilon: float
-    reach: float  # seconds: truncation * max span * duration cap
+    reach: float  # seconds: truncation * max span * duration cap + max |offset|
     normalised: bool  # output form
-    shared_span: bool  # every channel of a class has the same span (each side)
-    hold_ends: bool
-    laplace: bool  # exponential dominance
+    shared_span: bool  # every channel of a class has the same span (each side) and offset
+    clamp: float  # the animeme's u is clamped to [-clamp, clamp] (inf: not clamped)
     rest: np.ndarray  # [shape=(C,)]
 
 
@@ -146,8 +178,16 @@ class DamModel:
         Carry-over span; ``None`` means symmetric (= sigma).
     weight : np.ndarray or None [shape=(K,) or (K, C), positive]
         Dominance weight of each class; ``None`` means 1 everywhere.
-    hold_ends : bool, clamp the normalised time u to [-1/2, 1/2] (default False)
+    offset : np.ndarray or None [shape=(K,) or (K, C), seconds]
+        Dominance centre offsets; ``None`` means 0.
+    hold_ends : bool or float, clamp the normalised time u to [-1/2, 1/2]
+        (True) or [-h, h] (a number h > 0); default False
     dominance : {"gaussian", "exponential"}, the dominance shape (default gaussian)
+    power : float or np.ndarray [shape=(K,)] or None
+        Dominance shape exponent p per class (2 Gaussian, 1 exponential);
+        overrides ``dominance``. ``None``: from ``dominance``.
+    taper : bool, dominances reach zero continuously at the truncation (default False)
+    duration_exponent : float in [0, 1], how spans follow the capped duration (default 1)
     output_form : {"sum", "normalised"}
     truncation : float, spans beyond which an instance is ignored
     duration_cap : float, seconds, cap on the duration used for spans
@@ -172,8 +212,12 @@ class DamModel:
     rest_pose: np.ndarray | None = None
     sigma_after: np.ndarray | None = None
     weight: np.ndarray | None = None
-    hold_ends: bool = False
+    offset: np.ndarray | None = None
+    hold_ends: bool | float = False
     dominance: str = "gaussian"
+    power: float | np.ndarray | None = None
+    taper: bool = False
+    duration_exponent: float = 1.0
     fallbacks: Mapping[str, str] = field(default_factory=dict)
     mean_durations: Mapping[str, float] = field(default_factory=dict)
     metadata: Mapping[str, Any] = field(default_factory=dict)
@@ -208,15 +252,72 @@ class DamModel:
         w = self.weight if self.weight.ndim == 2 else np.repeat(self.weight[:, None], self.n_channels, 1)
         return np.array(w, np.float64, order="C")
 
+    def offset_array(self) -> np.ndarray:
+        """Dominance centre offsets [shape=(K, C)], seconds, float64 C-contiguous (zeros when none)."""
+        if self.offset is None:
+            return np.zeros((self.n_classes, self.n_channels))
+        o = self.offset if self.offset.ndim == 2 else np.repeat(self.offset[:, None], self.n_channels, 1)
+        return np.array(o, np.float64, order="C")
+
+    def power_array(self) -> np.ndarray:
+        """Dominance shape exponent p of each class [shape=(K,)], float64."""
+        if self.power is None:
+            p = 1.0 if self.dominance == "exponential" else 2.0
+            return np.full(self.n_classes, p)
+        return np.array(np.broadcast_to(self.power, (self.n_classes,)), np.float64)
+
+    @property
+    def clamp(self) -> float:
+        """The animeme's normalised time is clamped to [-clamp, clamp] (inf: never)."""
+        if self.hold_ends is False:
+            return math.inf
+        return 0.5 if self.hold_ends is True else float(self.hold_ends)
+
+    def span_duration(self, duration: np.ndarray | float) -> np.ndarray | float:
+        """The duration an instance's spans are multiples of (seconds):
+        ``cap * (min(d, cap) / cap) ** duration_exponent``."""
+        capped = np.minimum(duration, self.duration_cap)
+        if self.duration_exponent == 1.0:
+            return capped
+        return self.duration_cap * (capped / self.duration_cap) ** self.duration_exponent
+
     def max_span(self) -> float:
         """Largest sigma (before or after) over classes and channels."""
         before, after = self.span_arrays()
         return float(max(before.max(), after.max()))
 
     def reach(self) -> float:
-        """Seconds before its centre an instance can influence frames, at most:
-        ``truncation * max_sigma * duration_cap``."""
-        return self.truncation * self.max_span() * self.duration_cap
+        """Seconds from its centre that an instance can influence frames, at most:
+        ``truncation * max_sigma * duration_cap + max |offset|``."""
+        shift = 0.0 if self.offset is None else float(np.abs(self.offset).max())
+        return self.truncation * self.max_span() * self.duration_cap + shift
+
+    def anticipation(self) -> float:
+        """Seconds before an instance's *start* that it can first influence a
+        frame, at most over every class, channel and duration (lead included).
+
+        The streaming evaluator's watermark, and the lookahead a model needs
+        for its streaming output to equal its offline one. For each class and
+        channel, the earliest influence is ``start + d/2 - lead + offset -
+        truncation * sigma_before * dspan(d)``; this is the largest
+        ``lead - offset + max_d (truncation * sigma_before * dspan(d) - d/2)``.
+        """
+        before, _ = self.span_arrays()
+        reach = self.truncation * before  # (K, C), in span durations
+        cap, beta = self.duration_cap, self.duration_exponent
+        # f(d) = r * dspan(d) - d / 2 is concave on (0, cap] (beta <= 1) and falls beyond:
+        # its largest value is at the stationary point if inside, else at cap or 0.
+        at_cap = reach * cap - cap / 2
+        if beta >= 1.0:
+            best = np.maximum(at_cap, 0.0)
+        elif beta <= 0.0:
+            best = reach * cap  # d -> 0
+        else:
+            d_star = (2.0 * beta * reach * cap ** (1.0 - beta)) ** (1.0 / (1.0 - beta))
+            d_star = np.minimum(d_star, cap)
+            inside = reach * cap ** (1.0 - beta) * d_star**beta - d_star / 2
+            best = np.maximum(np.maximum(inside, at_cap), 0.0)
+        return float(self.lead + np.max(best - self.offset_array()))
 
     def kernel_args(self) -> KernelArgs:
         """The model's arrays and scalars as the evaluation kernels take them
@@ -225,20 +326,32 @@ class DamModel:
         if cached is not None:
             return cached
         before, after = self.span_arrays()
-        # Spans per class (not per channel), symmetric or not: one exp per instance.
-        shared = bool(np.all(before == before[:, :1]) and np.all(after == after[:, :1]))
+        offset = self.offset_array()
+        # Spans and offsets per class (not per channel), symmetric or not: one exp per instance.
+        shared = bool(
+            np.all(before == before[:, :1]) and np.all(after == after[:, :1]) and np.all(offset == offset[:, :1])
+        )
+        power = self.power_array()
+        if self.taper:
+            cut = np.exp(-(self.truncation**power) / power)
+            scale = 1.0 / (1.0 - cut)
+        else:
+            cut, scale = np.zeros(self.n_classes), np.ones(self.n_classes)
         args = KernelArgs(
             coef=np.array(self.coefficients, dtype=np.float64, order="C"),  # a writable copy
             span_before=before,
             span_after=after,
             weight=self.weight_array(),
+            offset=offset,
+            power=power,
+            cut=np.ascontiguousarray(cut, np.float64),
+            scale=np.ascontiguousarray(scale, np.float64),
             truncation=float(self.truncation),
             epsilon=float(self.epsilon),
             reach=float(self.reach()),
             normalised=self.output_form == "normalised",
             shared_span=shared,
-            hold_ends=bool(self.hold_ends),
-            laplace=self.dominance == "exponential",
+            clamp=float(self.clamp),
             rest=np.array(self.rest_pose, dtype=np.float64),
         )
         object.__setattr__(self, "_kernel_args", args)  # frozen dataclass
@@ -277,8 +390,12 @@ class DamModel:
             # Absent rather than null when unused: files without weights stay
             # readable by dam_live versions that predate the field.
             **({} if self.weight is None else {"weight": self.weight.tolist()}),
-            **({"hold_ends": True} if self.hold_ends else {}),
+            **({} if self.offset is None else {"offset": self.offset.tolist()}),
+            **({"hold_ends": self.hold_ends} if self.hold_ends is not False else {}),
             **({} if self.dominance == "gaussian" else {"dominance": self.dominance}),
+            **({} if self.power is None else {"power": _plain(self.power)}),
+            **({"taper": True} if self.taper else {}),
+            **({} if self.duration_exponent == 1.0 else {"duration_exponent": self.duration_exponent}),
             "output_form": self.output_form,
             "truncation": self.truncation,
             "duration_cap": self.duration_cap,
@@ -352,6 +469,11 @@ def _number(name: str, value: Any, *, minimum: float = 0.0) -> float:
     return float(value)
 
 
+def _plain(value: Any) -> Any:
+    """A float or array as JSON-ready numbers."""
+    return value.tolist() if isinstance(value, np.ndarray) else float(value)
+
+
 def _validate(model: DamModel) -> None:
     put = lambda name, value: object.__setattr__(model, name, value)  # noqa: E731 (frozen dataclass)
 
@@ -390,13 +512,39 @@ def _validate(model: DamModel) -> None:
         put("sigma_after", _array("sigma_after", model.sigma_after, sigma.shape, positive=True))
     if model.dominance not in DOMINANCE_SHAPES:
         raise ModelError(f"dominance: expected one of {DOMINANCE_SHAPES}, got {model.dominance!r}")
-    if not isinstance(model.hold_ends, bool):
-        raise ModelError(f"hold_ends: expected true or false, got {model.hold_ends!r}")
+    hold = model.hold_ends
+    if not isinstance(hold, bool):
+        if not isinstance(hold, (int, float)) or not (math.isfinite(hold) and hold > 0):
+            raise ModelError(f"hold_ends: expected true, false or a number h > 0 (clamp u to [-h, h]), got {hold!r}")
+        put("hold_ends", float(hold))
+    if model.power is not None:
+        power = _array("power", model.power)
+        if power.shape not in ((), (K,)):
+            raise ModelError(f"power: expected a number or shape ({K},), got {power.shape}")
+        low, high = POWER_BOUNDS
+        if not np.all((power >= low) & (power <= high)):
+            raise ModelError(f"power: dominance exponents must be in [{low:g}, {high:g}], got {power.tolist()}")
+        if model.dominance != "gaussian":
+            raise ModelError("power: give either power or dominance, not both (dominance 'exponential' is power 1)")
+        put("power", float(power) if power.ndim == 0 else power)
+    if not isinstance(model.taper, bool):
+        raise ModelError(f"taper: expected true or false, got {model.taper!r}")
+    beta = model.duration_exponent
+    if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not 0.0 <= beta <= 1.0:
+        raise ModelError(f"duration_exponent: expected a number in [0, 1], got {beta!r}")
+    put("duration_exponent", float(beta))
     if model.weight is not None:
         weight = _array("weight", model.weight, positive=True)
         if weight.shape not in ((K,), (K, C)):
             raise ModelError(f"weight: expected shape ({K},) or ({K}, {C}), got {weight.shape}")
         put("weight", weight)
+    if model.offset is not None:
+        offset = _array("offset", model.offset)
+        if offset.shape not in ((K,), (K, C)):
+            raise ModelError(f"offset: expected shape ({K},) or ({K}, {C}), got {offset.shape}")
+        if np.abs(offset).max() > MAX_OFFSET:
+            raise ModelError(f"offset: |offset| must be <= {MAX_OFFSET} s, got {np.abs(offset).max()!r}")
+        put("offset", offset)
 
     if model.output_form not in OUTPUT_FORMS:
         raise ModelError(f"output_form: expected one of {OUTPUT_FORMS}, got {model.output_form!r}")

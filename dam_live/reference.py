@@ -48,18 +48,21 @@ def evaluate_reference(
     cls = instances.cls
     mu = instances.mu[None, :, None]  # (1, N, 1)
     dt = t - mu  # (T, N, 1)
+    tau = dt - model.offset_array()[cls][None]  # (T, N, C): the dominance's own centre
     before, after = model.span_arrays()  # (K, C)
-    span = np.where(dt <= 0, before[cls][None], after[cls][None]) * instances.dspan[None, :, None]
-    inside = np.abs(dt) <= model.truncation * span
-    weight = model.weight_array()[cls][None]  # (1, N, C)
-    if model.dominance == "exponential":
-        shape = np.exp(-np.abs(dt) / span)
+    span = np.where(tau <= 0, before[cls][None], after[cls][None]) * instances.dspan[None, :, None]
+    x = np.abs(tau) / span
+    power = model.power_array()[cls][None, :, None]  # (1, N, 1)
+    shape = np.exp(-(x**power) / power)
+    if model.taper:
+        cut = np.exp(-(model.truncation**power) / power)
+        shape = (shape - cut) / (1.0 - cut)
+        inside = x < model.truncation
     else:
-        shape = np.exp(-(dt**2) / (2.0 * span**2))
+        inside = x <= model.truncation
+    weight = model.weight_array()[cls][None]  # (1, N, C)
     dominance = np.where(inside, weight * shape, 0.0)  # (T, N, C)
-    u = dt / instances.dur[None, :, None]
-    if model.hold_ends:
-        u = np.clip(u, -0.5, 0.5)
+    u = np.clip(dt / instances.dur[None, :, None], -model.clamp, model.clamp)
     coefficients = model.coefficients[cls]  # (N, M+1, C)
     powers = u[..., None] ** np.arange(model.order + 1)  # (T, N, 1, M+1)
     animeme = np.einsum("tnxm,nmc->tnc", powers, coefficients)

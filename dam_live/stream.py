@@ -143,12 +143,12 @@ class StreamingEvaluator:
         self._mapper = PhonemeMapper(on_unknown=on_unknown)
         self._args = model.kernel_args()
         before, after = model.span_arrays()
-        # Per class: how far past its centre an instance reaches, in capped durations.
+        # Per class: how far past its centre an instance reaches, in span durations,
+        # plus the latest dominance centre offset (seconds).
         self._class_reach = model.truncation * np.maximum(before.max(axis=1), after.max(axis=1))
+        self._class_shift = np.maximum(model.offset_array().max(axis=1), 0.0)
         # How far before a future event's onset it can influence frames.
-        self._reach_back = model.lead + model.duration_cap * max(
-            0.0, model.truncation * model.max_span() - 0.5
-        )
+        self._reach_back = model.anticipation()
         self._slots = _slots if _slots is not None else _Slots(capacity)
         self._prune_at = max(2, capacity // 2)
         self._warned: set[str] = set()
@@ -395,8 +395,9 @@ class StreamingEvaluator:
         duration = end - start
         s.dur[i] = duration
         s.mu[i] = 0.5 * (start + end) - model.lead
-        s.dspan[i] = min(duration, model.duration_cap)
-        s.until[i] = s.mu[i] + self._class_reach[s.cls[i]] * s.dspan[i]
+        s.dspan[i] = model.span_duration(duration)
+        k = s.cls[i]
+        s.until[i] = s.mu[i] + self._class_shift[k] + self._class_reach[k] * s.dspan[i]
 
     def _close_open(self, end: float) -> None:
         i = self._open

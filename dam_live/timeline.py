@@ -12,7 +12,8 @@ This is where the event policy lives, shared by the offline path
 - An onset-only event (``end=None``) ends at the next event's onset; the last
   one ends after the model's mean duration of its phoneme.
 - An instance's centre is shifted earlier by the model's ``lead``; its span
-  duration is ``min(duration, model.duration_cap)``.
+  duration is :meth:`DamModel.span_duration` of its duration
+  (``min(duration, model.duration_cap)`` unless the model says otherwise).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ class Instances(NamedTuple):
     cls : int32, class index into model.classes
     mu : float64, centre in seconds (lead applied)
     dur : float64, duration in seconds (for the normalised time u)
-    dspan : float64, capped duration in seconds (for the dominance span)
+    dspan : float64, span duration in seconds (the capped duration; see DamModel.span_duration)
     fade : float64, time the interrupt fade starts (+inf: never)
     """
 
@@ -111,7 +112,7 @@ def instances_from_segments(model: DamModel, segments: Sequence[tuple[str, float
         start[i], end[i] = s, e
     dur = end - start
     mu = 0.5 * (start + end) - model.lead
-    dspan = np.minimum(dur, model.duration_cap)
+    dspan = np.asarray(model.span_duration(dur), np.float64)
     return Instances(cls, mu, dur, dspan, np.full(n, np.inf))
 
 

@@ -26,10 +26,20 @@ def random_model(
     lead: float = 0.0,
     truncation: float = 3.0,
     weighted: bool = False,
-    hold_ends: bool = False,
+    hold_ends: bool | float = False,
     dominance: str = "gaussian",
+    offsets: bool = False,
+    power: str | float | None = None,
+    taper: bool = False,
+    duration_exponent: float = 1.0,
 ) -> DamModel:
-    """A random valid model; *weighted* adds dominance weights of the spans' shape."""
+    """A random valid model; *weighted* adds dominance weights of the spans' shape.
+
+    The options of the general dominance: *offsets* draws centre offsets
+    (+-60 ms) of the spans' shape, *power* is a shape exponent (a number)
+    or ``"class"`` (one drawn per class in [0.8, 3]), *taper* and
+    *duration_exponent* are the model fields, *hold_ends* True or a clamp.
+    """
     classes = ["sil", *rng.choice(PHONEMES[1:], size=n_classes - 1, replace=False).tolist()]
     shape = (n_classes, n_channels) if per_channel else (n_classes,)
     model = DamModel(
@@ -53,7 +63,21 @@ def random_model(
         model = model.replace(weight=np.exp(rng.normal(0.0, 1.0, shape)))
     if dominance != "gaussian":
         model = model.replace(dominance=dominance)
-    return model.replace(hold_ends=True) if hold_ends else model
+    if hold_ends is not False:
+        model = model.replace(hold_ends=hold_ends)
+    # The general dominance's options are drawn after everything else, so the
+    # models above stay what they were for a given seed.
+    if offsets:
+        model = model.replace(offset=rng.uniform(-0.06, 0.06, shape))
+    if power == "class":
+        model = model.replace(power=rng.uniform(0.8, 3.0, n_classes))
+    elif power is not None:
+        model = model.replace(power=float(power))
+    if taper:
+        model = model.replace(taper=True)
+    if duration_exponent != 1.0:
+        model = model.replace(duration_exponent=duration_exponent)
+    return model
 
 
 def small_model(

@@ -26,6 +26,13 @@ CASES = [
     dict(output_form="sum", hold_ends=True),
     dict(output_form="normalised", dominance="exponential", weighted=True, truncation=8.0),
     dict(output_form="sum", per_channel=True, asymmetric=True, dominance="exponential"),
+    # the general dominance: centre offsets, shape exponents, tapers, clamps, duration exponents
+    dict(output_form="normalised", offsets=True, weighted=True),
+    dict(output_form="normalised", per_channel=True, asymmetric=True, offsets=True, power="class"),
+    dict(output_form="normalised", power=1.0, taper=True, truncation=8.0, hold_ends=1.5),
+    dict(output_form="sum", power=1.5, taper=True, duration_exponent=0.0),
+    dict(output_form="normalised", per_channel=True, weighted=True, offsets=True, taper=True,
+         duration_exponent=0.5, hold_ends=0.8),
 ]
 
 
@@ -55,7 +62,7 @@ def test_block_kernel_fades_like_reference(rng):
     )
 
 
-@pytest.mark.parametrize("case", CASES[:4] + CASES[-5:])
+@pytest.mark.parametrize("case", CASES[:4] + CASES[-10:])
 def test_many_streams_kernel_equals_reference(rng, case):
     model = random_model(rng, n_channels=7, **case)
     n_streams, capacity = 9, 48

@@ -38,6 +38,39 @@ def test_dominance_weights_round_trip_and_default_to_ones(tmp_path, rng):
     assert np.array_equal(plain.weight_array(), np.ones((plain.n_classes, plain.n_channels)))
 
 
+def test_general_dominance_fields_round_trip_and_stay_absent_when_unused(tmp_path, rng):
+    model = random_model(rng, output_form="normalised", per_channel=True, asymmetric=True, weighted=True,
+                         offsets=True, power="class", taper=True, duration_exponent=0.5, hold_ends=1.5)
+    path = tmp_path / "general.json"
+    model.save(path)
+    loaded = load_model(path)
+    assert loaded.to_json() == model.to_json()
+    for name in ("offset", "power"):
+        assert np.array_equal(getattr(loaded, name), getattr(model, name))
+    assert (loaded.taper, loaded.duration_exponent, loaded.hold_ends, loaded.clamp) == (True, 0.5, 1.5, 1.5)
+    plain = random_model(rng)
+    absent = {"offset", "power", "taper", "duration_exponent", "hold_ends", "dominance"}
+    assert not absent & set(plain.to_dict())  # files without them stay readable by older versions
+    assert np.array_equal(plain.power_array(), np.full(plain.n_classes, 2.0)) and plain.clamp == np.inf
+    assert np.array_equal(random_model(rng, dominance="exponential").power_array(), np.ones(plain.n_classes))
+    assert random_model(rng, hold_ends=True).clamp == 0.5
+
+
+def test_span_duration_and_anticipation(rng):
+    model = random_model(rng, asymmetric=True, lead=0.01)
+    durations = np.array([0.01, 0.1, 0.3, 2.0])
+    np.testing.assert_array_equal(model.span_duration(durations), np.minimum(durations, model.duration_cap))
+    fixed = model.replace(duration_exponent=0.0)
+    np.testing.assert_array_equal(fixed.span_duration(durations), np.full(4, model.duration_cap))
+    # the anticipation is the largest lead of an instance's influence over its start, at any duration
+    for m in (model, fixed, model.replace(duration_exponent=0.5, offset=rng.uniform(-0.05, 0.05, model.n_classes))):
+        before, _ = m.span_arrays()
+        d = np.concatenate([np.geomspace(1e-4, 5.0, 4000), [m.duration_cap]])
+        earliest = d / 2 - m.lead + m.offset_array()[..., None] - m.truncation * before[..., None] * m.span_duration(d)
+        assert m.anticipation() >= -earliest.min() - 1e-12
+        assert m.anticipation() == pytest.approx(max(-earliest.min(), m.lead - m.offset_array().min()), abs=2e-3)
+
+
 def test_default_model_is_embedded_and_complete():
     assert default_model_path().is_file()
     model = load_default_model()
@@ -76,6 +109,14 @@ def _bad(tmp_path, mutate):
         (lambda d: d.update(lead=3.0), "lead"),
         (lambda d: d.update(weight=[0.0] * len(d["classes"])), "weight"),
         (lambda d: d.update(weight=[1.0, 2.0]), "weight"),
+        (lambda d: d.update(offset=[0.9] * len(d["classes"])), "offset"),
+        (lambda d: d.update(offset=[0.0, 0.1]), "offset"),
+        (lambda d: d.update(power=9.0), "power"),
+        (lambda d: d.update(power=[2.0, 1.0]), "power"),
+        (lambda d: d.update(power=1.0, dominance="exponential"), "power"),
+        (lambda d: d.update(taper="yes"), "taper"),
+        (lambda d: d.update(duration_exponent=1.5), "duration_exponent"),
+        (lambda d: d.update(hold_ends=-1.0), "hold_ends"),
         (lambda d: d.update(colour="red"), "colour"),
         (lambda d: d["coefficients"][0][0].__setitem__(0, None), "coefficients"),
     ],

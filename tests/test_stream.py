@@ -21,11 +21,16 @@ from factories import random_events, random_model
     onset_only=st.booleans(),
     chunks=st.lists(st.integers(1, 6), min_size=1, max_size=30),
     fps=st.sampled_from([25.0, 60.0, 100.0]),
+    general=st.booleans(),
 )
-def test_streamed_frames_equal_offline_behind_watermark(seed, form, onset_only, chunks, fps):
+def test_streamed_frames_equal_offline_behind_watermark(seed, form, onset_only, chunks, fps, general):
     rng = np.random.default_rng(seed)
     model = random_model(rng, output_form=form, per_channel=bool(rng.integers(2)),
                          asymmetric=bool(rng.integers(2)), lead=float(rng.uniform(0, 0.05)))
+    if general:  # centre offsets, shape exponents, a taper, a duration exponent
+        model = random_model(rng, output_form=form, per_channel=bool(rng.integers(2)), asymmetric=True,
+                             lead=float(rng.uniform(-0.05, 0.05)), offsets=True, power="class",
+                             taper=bool(rng.integers(2)), duration_exponent=float(rng.choice([0.0, 0.5, 1.0])))
     events = random_events(rng, int(rng.integers(1, 40)), onset_only=onset_only)
     times = frame_times(events[-1].start + 1.0, fps)
     stream = StreamingEvaluator(model)

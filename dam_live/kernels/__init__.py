@@ -42,15 +42,17 @@ M+1 coefficients, C channels): frame ``times`` float64, then the instances
 (:meth:`DamModel.kernel_args() <dam_live.model.DamModel.kernel_args>`,
 passed whole to the wrappers, unpacked in this order to the kernels):
 
-- ``coef`` float64 (K, M+1, C); ``span_before``/``span_after`` and the
-  dominance ``weight`` float64 (K, C);
+- ``coef`` float64 (K, M+1, C); ``span_before``/``span_after``, the
+  dominance ``weight`` and the centre ``offset`` (seconds) float64 (K, C);
+  the shape exponent ``power``, the taper's ``cut`` (g(truncation), 0
+  without a taper) and ``scale`` (1 / (1 - cut)) float64 (K,);
 - ``truncation``, ``epsilon``, ``reach`` (= truncation * max span *
-  duration cap, seconds) scalars;
+  duration cap + max |offset|, seconds) scalars;
 - ``normalised``: output form; ``shared_span``: every channel of a class
-  has the same span (on each side), so one exp per instance serves all
-  channels; ``hold_ends``: the animeme's normalised time is clamped to
-  [-1/2, 1/2] (it holds its end values outside the phoneme); ``laplace``:
-  the dominance is ``exp(-|dt| / span)`` instead of the Gaussian;
+  has the same span (on each side) and offset, so one exp per instance
+  serves all channels; ``clamp``: the animeme's normalised time is
+  clamped to [-clamp, clamp] (inf: never; 1/2 holds its end values
+  outside the phoneme);
 - ``rest`` float64 (C,);
 
 and last the output ``out`` float64 (T, C) or (S, C).

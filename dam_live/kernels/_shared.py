@@ -6,9 +6,9 @@ families), the interrupt fade, one instance's animeme accumulation and the
 frame's output form (streaming), and the Cohen-Massaro exponent (training).
 
 numba's on-disk cache follows the file of each cached kernel, not the files
-of what it inlines: after editing this module, touch ``_streaming.py`` and
-``_training.py`` and ``_baselines.py`` (or delete their ``__pycache__``) so the cached kernels
-are compiled again.
+of what it inlines: after editing this module, touch ``_streaming.py``,
+``_training.py`` and ``_baselines.py`` (or delete their ``__pycache__``) so
+the cached kernels are compiled again.
 """
 
 from __future__ import annotations
@@ -31,28 +31,37 @@ def _fade_weight(t, fade_start, fade_length):
 
 
 @njit(cache=True, inline="always")
-def _dominance(dt, span, laplace):
-    """Unweighted dominance at dt from the centre: Gaussian, or exponential (Laplace)."""
-    if laplace:
+def _dominance(dt, span, power):
+    """Unweighted dominance at dt from the centre, ``exp(-(|dt| / span)**p / p)``:
+    the Gaussian (p = 2) and exponential (p = 1) exactly as they always were."""
+    if power == 2.0:
+        return math.exp(-(dt * dt) / (2.0 * span * span))
+    if power == 1.0:
         return math.exp(-abs(dt) / span)
-    return math.exp(-(dt * dt) / (2.0 * span * span))
+    return math.exp(-((abs(dt) / span) ** power) / power)
 
 
 @njit(cache=True, inline="always")
-def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, truncation,
-                shared_span, hold_ends, laplace, acc, numerator, denominator):
-    """Add one instance's dominance-weighted animeme at time t."""
+def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, offset, power, cut, scale,
+                truncation, shared_span, clamp, acc, numerator, denominator):
+    """Add one instance's dominance-weighted animeme at time t.
+
+    The dominance of channel c is ``weight * (shape - cut) * scale`` at
+    ``tau = t - mu - offset`` (cut = 0 and scale = 1 without a taper);
+    the animeme is at ``u = (t - mu) / dur`` clamped to [-clamp, clamp].
+    """
     dt = t - mu
     n_coef = coef.shape[1]
     n_channels = coef.shape[2]
+    p = power[k]
     if shared_span:
-        # One span (per side) for every channel: test the truncation before any work.
-        span = (span_before[k, 0] if dt <= 0.0 else span_after[k, 0]) * dspan
-        if abs(dt) > truncation * span:
+        # One span (per side) and offset for every channel: test the truncation before any work.
+        tau = dt - offset[k, 0]
+        span = (span_before[k, 0] if tau <= 0.0 else span_after[k, 0]) * dspan
+        if abs(tau) > truncation * span:
             return
     u = dt / dur
-    if hold_ends:
-        u = min(max(u, -0.5), 0.5)
+    u = min(max(u, -clamp), clamp)
     # Horner, vectorised over channels: acc = A_k(u).
     for c in range(n_channels):
         acc[c] = coef[k, n_coef - 1, c]
@@ -60,19 +69,20 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
         for c in range(n_channels):
             acc[c] = acc[c] * u + coef[k, m, c]
     if shared_span:
-        e = _dominance(dt, span, laplace)
+        e = (_dominance(tau, span, p) - cut[k]) * scale[k]
         for c in range(n_channels):
             d = weight[k, c] * e
             numerator[c] += g * d * acc[c]
             denominator[c] += d
     else:
         for c in range(n_channels):
-            if dt <= 0.0:
+            tau = dt - offset[k, c]
+            if tau <= 0.0:
                 span = span_before[k, c] * dspan
             else:
                 span = span_after[k, c] * dspan
-            if abs(dt) <= truncation * span:
-                d = weight[k, c] * _dominance(dt, span, laplace)
+            if abs(tau) <= truncation * span:
+                d = weight[k, c] * ((_dominance(tau, span, p) - cut[k]) * scale[k])
                 numerator[c] += g * d * acc[c]
                 denominator[c] += d
 

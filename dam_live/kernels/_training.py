@@ -135,7 +135,7 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                         else:
                             span = span_after[k, g] * dspan[j]
                         if abs(dt) <= truncation * span:
-                            d = weight[k, g] * _dominance(dt, span, laplace)
+                            d = weight[k, g] * _dominance(dt, span, 1.0 if laplace else 2.0)
                             dom[na] = d
                             uu[na] = min(max(dt / dur[j], -0.5), 0.5) if hold_ends else dt / dur[j]
                             kk[na] = k
@@ -234,7 +234,7 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                     if span != last_span:
                         last_span = span
                         if abs(dt) <= truncation * span:
-                            last_d = _dominance(dt, span, laplace)
+                            last_d = _dominance(dt, span, 1.0 if laplace else 2.0)
                         else:
                             last_d = 0.0
                     dom[na, c] = weight[k, c] * last_d
