@@ -18,6 +18,7 @@ A model file is JSON, human-readable and versioned. Format version 1::
       "power": absent | p | [...K],                       # dominance shape exponent (optional)
       "taper": absent | true,                             # dominances reach 0 at the truncation (optional)
       "duration_exponent": absent | beta,                 # how spans scale with duration (optional)
+      "anticipation_limit": absent | L,                   # no influence before start - L, s (optional)
       "output_form": "sum" | "normalised",
       "truncation": 3.0,                                  # K_trunc, in spans
       "duration_cap": 0.3,                                # seconds
@@ -65,6 +66,14 @@ Cohen-Massaro's rates are: with M = 0, p = 1, exponent 0, the normalised
 form, a large truncation and a small epsilon this model *is*
 Cohen-Massaro (``../shared/reference/models.md``). ``offset`` moves a
 dominance's centre (positive: later), not the animeme's time.
+
+With ``anticipation_limit`` L every dominance is multiplied by a window
+that is 0 until L seconds before its phoneme starts and rises with a
+smoothstep to 1 at the start: a phoneme influences nothing before
+``start - L``. A streaming source that sends each phoneme L seconds ahead
+(the live lookahead) then gives exactly the offline output, continuously
+(a phoneme that becomes known does not pop in); a model fitted with the
+limit was fitted on what the streaming evaluator will see.
 
 With ``hold_ends`` the animeme is evaluated at u clamped to [-1/2, 1/2]
 (``true``) or to [-h, h] (a number h): it holds its end values outside its
@@ -155,6 +164,8 @@ class KernelArgs(NamedTuple):
     normalised: bool  # output form
     shared_span: bool  # every channel of a class has the same span (each side) and offset
     clamp: float  # the animeme's u is clamped to [-clamp, clamp] (inf: not clamped)
+    lead: float  # seconds: an instance starts at mu + lead - dur / 2
+    window: float  # anticipation limit, seconds (inf: none)
     rest: np.ndarray  # [shape=(C,)]
 
 
@@ -188,6 +199,8 @@ class DamModel:
         overrides ``dominance``. ``None``: from ``dominance``.
     taper : bool, dominances reach zero continuously at the truncation (default False)
     duration_exponent : float in [0, 1], how spans follow the capped duration (default 1)
+    anticipation_limit : float or None, seconds before its start an instance may first
+        influence a frame (a window; None: no limit)
     output_form : {"sum", "normalised"}
     truncation : float, spans beyond which an instance is ignored
     duration_cap : float, seconds, cap on the duration used for spans
@@ -218,6 +231,7 @@ class DamModel:
     power: float | np.ndarray | None = None
     taper: bool = False
     duration_exponent: float = 1.0
+    anticipation_limit: float | None = None
     fallbacks: Mapping[str, str] = field(default_factory=dict)
     mean_durations: Mapping[str, float] = field(default_factory=dict)
     metadata: Mapping[str, Any] = field(default_factory=dict)
@@ -317,7 +331,8 @@ class DamModel:
             d_star = np.minimum(d_star, cap)
             inside = reach * cap ** (1.0 - beta) * d_star**beta - d_star / 2
             best = np.maximum(np.maximum(inside, at_cap), 0.0)
-        return float(self.lead + np.max(best - self.offset_array()))
+        reach = float(self.lead + np.max(best - self.offset_array()))
+        return reach if self.anticipation_limit is None else min(reach, float(self.anticipation_limit))
 
     def kernel_args(self) -> KernelArgs:
         """The model's arrays and scalars as the evaluation kernels take them
@@ -352,6 +367,8 @@ class DamModel:
             normalised=self.output_form == "normalised",
             shared_span=shared,
             clamp=float(self.clamp),
+            lead=float(self.lead),
+            window=math.inf if self.anticipation_limit is None else float(self.anticipation_limit),
             rest=np.array(self.rest_pose, dtype=np.float64),
         )
         object.__setattr__(self, "_kernel_args", args)  # frozen dataclass
@@ -396,6 +413,7 @@ class DamModel:
             **({} if self.power is None else {"power": _plain(self.power)}),
             **({"taper": True} if self.taper else {}),
             **({} if self.duration_exponent == 1.0 else {"duration_exponent": self.duration_exponent}),
+            **({} if self.anticipation_limit is None else {"anticipation_limit": self.anticipation_limit}),
             "output_form": self.output_form,
             "truncation": self.truncation,
             "duration_cap": self.duration_cap,
@@ -533,6 +551,11 @@ def _validate(model: DamModel) -> None:
     if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not 0.0 <= beta <= 1.0:
         raise ModelError(f"duration_exponent: expected a number in [0, 1], got {beta!r}")
     put("duration_exponent", float(beta))
+    limit = model.anticipation_limit
+    if limit is not None:
+        if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not (math.isfinite(limit) and limit > 0):
+            raise ModelError(f"anticipation_limit: expected seconds > 0 (or absent), got {limit!r}")
+        put("anticipation_limit", float(limit))
     if model.weight is not None:
         weight = _array("weight", model.weight, positive=True)
         if weight.shape not in ((K,), (K, C)):

@@ -62,6 +62,11 @@ def evaluate_reference(
         inside = x <= model.truncation
     weight = model.weight_array()[cls][None]  # (1, N, C)
     dominance = np.where(inside, weight * shape, 0.0)  # (T, N, C)
+    if model.anticipation_limit is not None:
+        limit = model.anticipation_limit
+        opens = instances.mu + model.lead - 0.5 * instances.dur - limit  # window opens L before the start
+        x = np.clip((t - opens[None, :, None]) / limit, 0.0, 1.0)
+        dominance = dominance * (x * x * (3.0 - 2.0 * x))
     u = np.clip(dt / instances.dur[None, :, None], -model.clamp, model.clamp)
     coefficients = model.coefficients[cls]  # (N, M+1, C)
     powers = u[..., None] ** np.arange(model.order + 1)  # (T, N, 1, M+1)

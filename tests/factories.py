@@ -32,13 +32,15 @@ def random_model(
     power: str | float | None = None,
     taper: bool = False,
     duration_exponent: float = 1.0,
+    anticipation_limit: float | None = None,
 ) -> DamModel:
     """A random valid model; *weighted* adds dominance weights of the spans' shape.
 
     The options of the general dominance: *offsets* draws centre offsets
     (+-60 ms) of the spans' shape, *power* is a shape exponent (a number)
     or ``"class"`` (one drawn per class in [0.8, 3]), *taper* and
-    *duration_exponent* are the model fields, *hold_ends* True or a clamp.
+    *duration_exponent* and *anticipation_limit* are the model fields,
+    *hold_ends* True or a clamp.
     """
     classes = ["sil", *rng.choice(PHONEMES[1:], size=n_classes - 1, replace=False).tolist()]
     shape = (n_classes, n_channels) if per_channel else (n_classes,)
@@ -77,6 +79,8 @@ def random_model(
         model = model.replace(taper=True)
     if duration_exponent != 1.0:
         model = model.replace(duration_exponent=duration_exponent)
+    if anticipation_limit is not None:
+        model = model.replace(anticipation_limit=anticipation_limit)
     return model
 
 

@@ -33,6 +33,8 @@ CASES = [
     dict(output_form="sum", power=1.5, taper=True, duration_exponent=0.0),
     dict(output_form="normalised", per_channel=True, weighted=True, offsets=True, taper=True,
          duration_exponent=0.5, hold_ends=0.8),
+    dict(output_form="normalised", asymmetric=True, offsets=True, taper=True, anticipation_limit=0.1, lead=0.02),
+    dict(output_form="sum", per_channel=True, power="class", anticipation_limit=0.05),
 ]
 
 
@@ -62,7 +64,7 @@ def test_block_kernel_fades_like_reference(rng):
     )
 
 
-@pytest.mark.parametrize("case", CASES[:4] + CASES[-10:])
+@pytest.mark.parametrize("case", CASES[:4] + CASES[-12:])
 def test_many_streams_kernel_equals_reference(rng, case):
     model = random_model(rng, n_channels=7, **case)
     n_streams, capacity = 9, 48

@@ -111,7 +111,8 @@ def test_dam_loss_gradient_matches_finite_differences(rng, normalised):
             normalised=normalised, targets=y,
         )
 
-    _, _, grad_before, grad_after, grad_lead = loss(before, after, lead)
+    result = loss(before, after, lead)
+    grad_before, grad_after, grad_lead = result.grad_before, result.grad_after, result.grad_lead
     h = 1e-6
     for k, c in [(0, 0), (1, 2), (3, 1)]:
         e = np.zeros((K, C))
@@ -154,13 +155,13 @@ def test_weighted_loss_matches_reference_and_finite_differences(rng):
         return training.train_dam_loss(
             p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"],
             p["instance_offsets"], coef, before, after, rest, truncation=truncation, epsilon=1e-4,
-            normalised=True, targets=y, weight=w, want_weight=True,
+            normalised=True, targets=y, weight=w,
         )
 
     _, pred, *_ = loss(weight, truncation=3.0)
     model = _model(coef, rest, before, after, normalised=True, truncation=3.0).replace(weight=weight)
     _assert_matches_reference(pred, model, p)
-    grad_weight = loss(weight)[5]
+    grad_weight = loss(weight).grad_weight
     h = 1e-6
     for k, c in [(0, 0), (1, 2), (3, 1), (2, 0)]:
         e = np.zeros((K, C))
@@ -168,13 +169,13 @@ def test_weighted_loss_matches_reference_and_finite_differences(rng):
         numeric = (loss(weight * np.exp(e))[0] - loss(weight * np.exp(-e))[0]) / (2 * h)
         assert grad_weight[k, c] == pytest.approx(numeric, rel=1e-5, abs=1e-7)
     assert np.abs(grad_weight).max() > 1e-3  # the check is not vacuous
-    # Without want_weight the old five results come back, with ones as weights.
+    # No weights are ones as weights.
     plain = training.train_dam_loss(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
         coef, before, after, rest, truncation=3.0, epsilon=1e-4, normalised=True, targets=y,
     )
     ones = loss(np.ones((K, C)), truncation=3.0)
-    assert len(plain) == 5 and plain[0] == ones[0]
+    assert plain.loss == ones.loss
 
 
 def test_held_ends_gram_loss_and_lead_gradient(rng):
@@ -188,7 +189,7 @@ def test_held_ends_gram_loss_and_lead_gradient(rng):
         return training.train_dam_loss(
             p["times"], p["frame_offsets"], p["cls"], p["mu"] - shift, p["dur"], p["dspan"],
             p["instance_offsets"], coef, before, after, rest, truncation=truncation, epsilon=1e-4,
-            normalised=True, targets=y, hold_ends=True,
+            normalised=True, targets=y, clamp=0.5,
         )
 
     _, pred, *_ = loss(0.0, truncation=3.0)
@@ -200,14 +201,14 @@ def test_held_ends_gram_loss_and_lead_gradient(rng):
     )[1]
     assert np.abs(pred - unclamped).max() > 1e-3  # clamping changes the output
     lead, h = 0.011, 1e-6
-    grad_lead = loss(lead)[4]
+    grad_lead = loss(lead).grad_lead
     numeric = (loss(lead + h)[0] - loss(lead - h)[0]) / (2 * h)
     assert grad_lead == pytest.approx(numeric, rel=1e-5, abs=1e-6)
     # The design matrix holds the clamped powers of u.
     gram, _ = training.train_dam_gram(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
         before, after, order=M, truncation=3.0, epsilon=1e-4, normalised=True, targets=y,
-        channel_shared=False, hold_ends=True,
+        channel_shared=False, clamp=0.5,
     )
     coef_flat = np.concatenate([[0.0], coef[:, :, 0].ravel()])
     fitted = pred[:, 0] - rest[0]
@@ -227,7 +228,7 @@ def test_exponential_dominance_gram_loss_and_gradients(rng):
         return training.train_dam_loss(
             p["times"], p["frame_offsets"], p["cls"], p["mu"] - shift, p["dur"], p["dspan"],
             p["instance_offsets"], coef, b, a, rest, truncation=truncation, epsilon=1e-4,
-            normalised=True, targets=y, weight=weight, laplace=True,
+            normalised=True, targets=y, weight=weight, power=1.0,
         )
 
     _, pred, *_ = loss(before, after, 0.0, truncation=8.0)
@@ -236,7 +237,8 @@ def test_exponential_dominance_gram_loss_and_gradients(rng):
     )
     _assert_matches_reference(pred, model, p)
     lead, h = 0.013, 1e-6
-    _, _, grad_before, grad_after, grad_lead = loss(before, after, lead)
+    result = loss(before, after, lead)
+    grad_before, grad_after, grad_lead = result.grad_before, result.grad_after, result.grad_lead
     for k, c in [(0, 0), (1, 2), (3, 1)]:
         e = np.zeros((K, C))
         e[k, c] = h
@@ -250,7 +252,7 @@ def test_exponential_dominance_gram_loss_and_gradients(rng):
     gram, _ = training.train_dam_gram(
         p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"],
         before, after, order=M, truncation=8.0, epsilon=1e-4, normalised=True, targets=y,
-        channel_shared=False, weight=weight, laplace=True,
+        channel_shared=False, weight=weight, power=1.0,
     )
     for c in range(C):
         a = np.concatenate([[0.0], coef[:, :, c].ravel()])
@@ -303,3 +305,100 @@ def test_parallel_kernels_agree_with_the_serial_path(rng, monkeypatch):
     for a, b in zip(serial, parallel):
         for x, z in zip(a, b):
             np.testing.assert_allclose(x, z, rtol=1e-10, atol=1e-12)
+
+
+def _general_dominance(rng, *, taper):
+    """Random spans, weights, centre offsets and shape exponents (one a Gaussian, one exponential)."""
+    before, after = rng.uniform(0.3, 1.0, (K, C)), rng.uniform(0.3, 1.0, (K, C))
+    weight = np.exp(rng.normal(0, 0.5, (K, C)))
+    offset = rng.uniform(-0.04, 0.04, (K, C))
+    power = np.array([2.0, 1.0, *rng.uniform(0.8, 3.0, K - 2)])
+    return dict(before=before, after=after, weight=weight, offset=offset, power=power, taper=taper)
+
+
+@pytest.mark.parametrize("taper", [False, True])
+def test_general_dominance_gram_and_loss_match_the_reference_model(rng, taper):
+    p = _packed(rng)
+    g = _general_dominance(rng, taper=taper)
+    coef = rng.normal(0, 0.3, (K, M + 1, C))
+    rest = rng.uniform(0, 0.2, C)
+    y = rng.normal(0, 0.3, (p["times"].size, C))
+    options = dict(weight=g["weight"], offset=g["offset"], power=g["power"], taper=taper, clamp=1.5, window=0.08,
+                   lead=0.01)
+    packed = (p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"])
+    packed = (p["times"], p["frame_offsets"], p["cls"], p["mu"] - 0.01, p["dur"], p["dspan"], p["instance_offsets"])
+    result = training.train_dam_loss(*packed, coef, g["before"], g["after"], rest, truncation=4.0, epsilon=1e-3,
+                                     normalised=True, targets=y, **options)
+    model = _model(coef, rest, g["before"], g["after"], normalised=True, truncation=4.0).replace(
+        weight=g["weight"], offset=g["offset"], power=g["power"], taper=taper, hold_ends=1.5, epsilon=1e-3,
+        anticipation_limit=0.08, lead=0.01,
+    )
+    _assert_matches_reference(result.pred, model, {**p, "mu": p["mu"] - 0.01})
+    gram, _ = training.train_dam_gram(*packed, g["before"], g["after"], order=M, truncation=4.0, epsilon=1e-3,
+                                      normalised=True, targets=y, channel_shared=False, **options)
+    for c in range(C):  # the design reproduces the prediction: a^T G a = |Phi a|^2
+        a = np.concatenate([[0.0], coef[:, :, c].ravel()])
+        mix = result.pred[:, c] - rest[c]
+        assert a @ gram[c] @ a == pytest.approx(float(mix @ mix), rel=1e-9)
+
+
+@pytest.mark.parametrize("taper", [False, True])
+def test_general_dominance_gradients_match_finite_differences(rng, taper):
+    p = _packed(rng)
+    g = _general_dominance(rng, taper=taper)
+    coef = rng.normal(0, 0.3, (K, M + 1, C))
+    rest = rng.uniform(0, 0.2, C)
+    y = rng.normal(0, 0.3, (p["times"].size, C))
+    # Without a taper the truncation edge is not differentiated: put it out of reach.
+    truncation = 4.0 if taper else 40.0
+
+    def loss(before=g["before"], after=g["after"], weight=g["weight"], offset=g["offset"], power=g["power"],
+             shift=0.013):
+        return training.train_dam_loss(
+            p["times"], p["frame_offsets"], p["cls"], p["mu"] - shift, p["dur"], p["dspan"],
+            p["instance_offsets"], coef, before, after, rest, truncation=truncation, epsilon=1e-3,
+            normalised=True, targets=y, weight=weight, offset=offset, power=power, taper=taper, clamp=1.5,
+            window=0.08, lead=shift, want_power=True,
+        )
+
+    result = loss()
+    h = 1e-6
+    for k, c in [(0, 0), (1, 2), (3, 1), (2, 0)]:
+        e = np.zeros((K, C))
+        e[k, c] = h
+        for name, grad, up, down in [
+            ("before", result.grad_before, dict(before=g["before"] * np.exp(e)), dict(before=g["before"] * np.exp(-e))),
+            ("after", result.grad_after, dict(after=g["after"] * np.exp(e)), dict(after=g["after"] * np.exp(-e))),
+            ("weight", result.grad_weight, dict(weight=g["weight"] * np.exp(e)), dict(weight=g["weight"] * np.exp(-e))),
+            ("offset", result.grad_offset, dict(offset=g["offset"] + e), dict(offset=g["offset"] - e)),
+        ]:
+            numeric = (loss(**up).loss - loss(**down).loss) / (2 * h)
+            assert grad[k, c] == pytest.approx(numeric, rel=1e-4, abs=1e-6), (name, k, c)
+    for k in range(K):
+        e = np.zeros(K)
+        e[k] = h
+        numeric = (loss(power=g["power"] + e).loss - loss(power=g["power"] - e).loss) / (2 * h)
+        assert result.grad_power[k] == pytest.approx(numeric, rel=1e-4, abs=1e-6), k
+    numeric = (loss(shift=0.013 + h).loss - loss(shift=0.013 - h).loss) / (2 * h)
+    assert result.grad_lead == pytest.approx(numeric, rel=1e-4, abs=1e-6)
+    # the checks are not vacuous
+    assert min(np.abs(result.grad_offset).max(), np.abs(result.grad_power).max(), abs(result.grad_lead)) > 1e-3
+
+
+def test_taper_makes_every_dominance_reach_zero_at_the_truncation(rng):
+    times = np.arange(0.0, 2.0, 0.001)
+    one = dict(cls=np.array([1], np.int32), mu=np.array([1.0]), dur=np.array([0.2]), dspan=np.array([0.2]))
+    coef = np.zeros((K, M + 1, C))
+    coef[:, 0, :] = 1.0  # the sum form with a constant animeme shows the dominance itself
+    spans = rng.uniform(0.5, 1.0, (K, C))
+    largest_step = {}
+    for taper in (False, True):
+        result = training.train_dam_loss(
+            times, [0, times.size], one["cls"], one["mu"], one["dur"], one["dspan"], [0, 1], coef, spans, spans,
+            np.zeros(C), truncation=3.0, epsilon=1e-3, normalised=False, targets=np.zeros((times.size, C)),
+            power=1.0, taper=taper,
+        )
+        assert result.pred.max() > 0.99 and result.pred[0].max() == result.pred[-1].max() == 0.0
+        largest_step[taper] = np.abs(np.diff(result.pred, axis=0)).max()
+    assert largest_step[False] > 0.04  # exp(-3): the cut at the truncation is a jump
+    assert largest_step[True] < 0.02  # with the taper the dominance reaches zero there

@@ -30,7 +30,8 @@ def test_streamed_frames_equal_offline_behind_watermark(seed, form, onset_only, 
     if general:  # centre offsets, shape exponents, a taper, a duration exponent
         model = random_model(rng, output_form=form, per_channel=bool(rng.integers(2)), asymmetric=True,
                              lead=float(rng.uniform(-0.05, 0.05)), offsets=True, power="class",
-                             taper=bool(rng.integers(2)), duration_exponent=float(rng.choice([0.0, 0.5, 1.0])))
+                             taper=bool(rng.integers(2)), duration_exponent=float(rng.choice([0.0, 0.5, 1.0])),
+                             anticipation_limit=float(rng.choice([0.05, 0.1, 0.3])) if rng.integers(2) else None)
     events = random_events(rng, int(rng.integers(1, 40)), onset_only=onset_only)
     times = frame_times(events[-1].start + 1.0, fps)
     stream = StreamingEvaluator(model)
@@ -235,3 +236,24 @@ def test_bank_tick_equals_single_streams(rng):
         for i in range(5):
             np.testing.assert_allclose(out[i], singles[i].frame(t + offsets[i]), atol=1e-12)
     assert [bank[i].active for i in range(5)] == [s.active for s in singles]
+
+
+def test_a_lookahead_of_the_anticipation_limit_streams_the_offline_output_with_nothing_late(rng):
+    """Phonemes sent L seconds before they start, frames asked for in real time: with the
+    model's anticipation limited to L, every frame equals the offline one, and none is late.
+    (A gap the evaluator fills with silence is only known when the next phoneme comes, so
+    the sequences here have their silences as events, as aligners and TTS engines send them.)"""
+    for limit in (0.05, 0.1, 0.2):
+        model = random_model(rng, output_form="normalised", asymmetric=True, offsets=True, taper=True,
+                             truncation=4.0, anticipation_limit=limit)
+        events = random_events(rng, 40, gaps=False)
+        times = frame_times(events[-1].end, 100.0)
+        stream = StreamingEvaluator(model)
+        frames, pushed = [], 0
+        for t in times:
+            while pushed < len(events) and events[pushed].start - limit <= t:
+                stream.push(events[pushed])
+                pushed += 1
+            frames.append(stream.frame(t))
+        np.testing.assert_allclose(np.array(frames), synthesize(model, events, times), atol=1e-9)
+        assert stream.stats["late"] == 0 and model.anticipation() <= limit

@@ -52,17 +52,39 @@ passed whole to the wrappers, unpacked in this order to the kernels):
   has the same span (on each side) and offset, so one exp per instance
   serves all channels; ``clamp``: the animeme's normalised time is
   clamped to [-clamp, clamp] (inf: never; 1/2 holds its end values
-  outside the phoneme);
+  outside the phoneme); ``lead`` (seconds: an instance starts at
+  ``mu + lead - dur / 2``) and ``window``, the anticipation limit (seconds;
+  inf: none): an instance counts from ``window`` seconds before its start,
+  faded in with a smoothstep;
 - ``rest`` float64 (C,);
 
 and last the output ``out`` float64 (T, C) or (S, C).
 
-numba's cache follows each cached kernel's own file: after editing
-``_shared.py``, touch the modules that inline it (see its docstring).
+numba's cache follows each cached kernel's own file, not the files of the
+helpers it inlines: :func:`_drop_stale_caches` (run on import) deletes the
+cached kernels that are older than ``_shared.py``, so an edited helper is
+never run stale.
 """
 
 from __future__ import annotations
 
-from .streaming import evaluate_block, evaluate_streams, warm_up
+from pathlib import Path
+
+
+def _drop_stale_caches() -> None:
+    """Delete cached kernels older than the inline helpers they were compiled with."""
+    here = Path(__file__).parent
+    try:
+        helpers = (here / "_shared.py").stat().st_mtime
+        for cached in (here / "__pycache__").glob("_*.nb[ic]"):
+            if cached.name.split(".")[0] in ("_streaming", "_training", "_baselines") and cached.stat().st_mtime < helpers:
+                cached.unlink()
+    except OSError:  # no cache folder, or a read-only install: nothing to do
+        pass
+
+
+_drop_stale_caches()
+
+from .streaming import evaluate_block, evaluate_streams, warm_up  # noqa: E402
 
 __all__ = ["evaluate_block", "evaluate_streams", "warm_up"]

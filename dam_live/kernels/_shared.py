@@ -6,9 +6,8 @@ families), the interrupt fade, one instance's animeme accumulation and the
 frame's output form (streaming), and the Cohen-Massaro exponent (training).
 
 numba's on-disk cache follows the file of each cached kernel, not the files
-of what it inlines: after editing this module, touch ``_streaming.py``,
-``_training.py`` and ``_baselines.py`` (or delete their ``__pycache__``) so
-the cached kernels are compiled again.
+of what it inlines: :mod:`dam_live.kernels` deletes the cached kernels that
+are older than this file when it is imported, so they are compiled again.
 """
 
 from __future__ import annotations
@@ -31,6 +30,22 @@ def _fade_weight(t, fade_start, fade_length):
 
 
 @njit(cache=True, inline="always")
+def _window_weight(t, mu, dur, lead, window):
+    """The anticipation window of an instance at time t: 0 until *window*
+    seconds before its start (``mu + lead - dur / 2``), a smoothstep to 1 at
+    the start; 1 everywhere when *window* is inf (no limit)."""
+    if window == math.inf:
+        return 1.0
+    open_at = mu + lead - 0.5 * dur - window
+    if t <= open_at:
+        return 0.0
+    x = (t - open_at) / window
+    if x >= 1.0:
+        return 1.0
+    return x * x * (3.0 - 2.0 * x)
+
+
+@njit(cache=True, inline="always")
 def _dominance(dt, span, power):
     """Unweighted dominance at dt from the centre, ``exp(-(|dt| / span)**p / p)``:
     the Gaussian (p = 2) and exponential (p = 1) exactly as they always were."""
@@ -43,13 +58,17 @@ def _dominance(dt, span, power):
 
 @njit(cache=True, inline="always")
 def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, offset, power, cut, scale,
-                truncation, shared_span, clamp, acc, numerator, denominator):
+                truncation, shared_span, clamp, lead, window, acc, numerator, denominator):
     """Add one instance's dominance-weighted animeme at time t.
 
     The dominance of channel c is ``weight * (shape - cut) * scale`` at
-    ``tau = t - mu - offset`` (cut = 0 and scale = 1 without a taper);
-    the animeme is at ``u = (t - mu) / dur`` clamped to [-clamp, clamp].
+    ``tau = t - mu - offset`` (cut = 0 and scale = 1 without a taper),
+    times the anticipation window (0 before ``start - window``); the
+    animeme is at ``u = (t - mu) / dur`` clamped to [-clamp, clamp].
     """
+    win = _window_weight(t, mu, dur, lead, window)
+    if win == 0.0:
+        return
     dt = t - mu
     n_coef = coef.shape[1]
     n_channels = coef.shape[2]
@@ -69,7 +88,7 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
         for c in range(n_channels):
             acc[c] = acc[c] * u + coef[k, m, c]
     if shared_span:
-        e = (_dominance(tau, span, p) - cut[k]) * scale[k]
+        e = (_dominance(tau, span, p) - cut[k]) * scale[k] * win
         for c in range(n_channels):
             d = weight[k, c] * e
             numerator[c] += g * d * acc[c]
@@ -82,7 +101,7 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
             else:
                 span = span_after[k, c] * dspan
             if abs(tau) <= truncation * span:
-                d = weight[k, c] * ((_dominance(tau, span, p) - cut[k]) * scale[k])
+                d = weight[k, c] * ((_dominance(tau, span, p) - cut[k]) * scale[k] * win)
                 numerator[c] += g * d * acc[c]
                 denominator[c] += d
 

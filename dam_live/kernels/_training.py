@@ -26,7 +26,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ._shared import _dominance
+from ._shared import _dominance, _window_weight
 
 
 @njit(cache=True)
@@ -47,24 +47,52 @@ def _max_instances(instance_offsets):
 
 
 @njit(cache=True)
-def _class_support(span_before, span_after, truncation):
-    """Per class: the largest truncated span over channels and sides (in capped durations)."""
+def _class_support(span_before, span_after, offset, truncation):
+    """Per class: the largest truncated span over channels and sides (in span
+    durations), and the largest |offset| over channels (seconds)."""
     n_classes, n_channels = span_before.shape
     support = np.zeros(n_classes)
+    shift = np.zeros(n_classes)
     for k in range(n_classes):
         for c in range(n_channels):
             support[k] = max(support[k], span_before[k, c], span_after[k, c])
+            shift[k] = max(shift[k], abs(offset[k, c]))
         support[k] *= truncation
-    return support
+    return support, shift
 
 
 @njit(cache=True)
-def _window_reach(dspan, j0, j1, support):
+def _window_reach(dspan, j0, j1, support, shift):
     """Seconds around a frame that can hold an instance reaching it (one utterance)."""
     reach = 0.0
     for j in range(j0, j1):
         reach = max(reach, dspan[j])
-    return reach * support.max()
+    return reach * support.max() + shift.max()
+
+
+@njit(cache=True, inline="always")
+def _unit_dominance(tau, span, power, cut, scale, dcut, want_power):
+    """One instance's dominance per unit weight at tau = t - mu - offset, and
+    its derivatives: ``(E, dE/dlog(span), dE/d(offset), dE/d(power))`` with
+    E = (g - cut) * scale, g = exp(-x**p / p), x = |tau| / span (the
+    truncation is the caller's test). dE/dpower only when *want_power*."""
+    g = _dominance(tau, span, power)
+    x = abs(tau) / span
+    if power == 2.0:
+        xp = x * x
+    elif power == 1.0:
+        xp = x
+    else:
+        xp = x**power
+    e = (g - cut) * scale
+    d_log_span = scale * g * xp  # dg/dlog(span) = g x^p
+    d_offset = 0.0 if tau == 0.0 else d_log_span / tau  # -dg/dtau = g x^(p-1) sign(tau) / span
+    d_power = 0.0
+    if want_power:
+        dg = 0.0 if x == 0.0 else g * (xp / power) * (1.0 / power - math.log(x))
+        # cut and scale = 1 / (1 - cut) move with p too (the taper's g(truncation))
+        d_power = scale * scale * dcut * (g - cut) + scale * (dg - dcut)
+    return e, d_log_span, d_offset, d_power
 
 
 @njit(cache=True)
@@ -103,8 +131,8 @@ def _cholesky_solve(a, b):
 
 @njit(cache=True)
 def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before,
-                    span_after, weight, order, truncation, epsilon, normalised, hold_ends, laplace, targets,
-                    gram, rhs, support):
+                    span_after, weight, offset, power, cut, scale, order, truncation, epsilon, normalised,
+                    clamp, lead, window, targets, gram, rhs, support, shift):
     n_coef = order + 1
     n_channels = targets.shape[1]
     n_groups = gram.shape[0]
@@ -116,7 +144,7 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
     kk = np.empty(most, np.int64)
     for q in range(q0, q1):
         j0, j1 = instance_offsets[q], instance_offsets[q + 1]
-        reach = _window_reach(dspan, j0, j1, support)
+        reach = _window_reach(dspan, j0, j1, support, shift)
         lo = j0
         for i in range(frame_offsets[q], frame_offsets[q + 1]):
             t = times[i]
@@ -129,25 +157,27 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                 while j < j1 and mu[j] <= t + reach:
                     dt = t - mu[j]
                     k = cls[j]
-                    if abs(dt) <= support[k] * dspan[j]:
-                        if dt <= 0.0:
+                    win = _window_weight(t, mu[j], dur[j], lead, window)
+                    if win > 0.0 and abs(dt) <= support[k] * dspan[j] + shift[k]:
+                        tau = dt - offset[k, g]
+                        if tau <= 0.0:
                             span = span_before[k, g] * dspan[j]
                         else:
                             span = span_after[k, g] * dspan[j]
-                        if abs(dt) <= truncation * span:
-                            d = weight[k, g] * _dominance(dt, span, 1.0 if laplace else 2.0)
+                        if abs(tau) <= truncation * span:
+                            d = weight[k, g] * ((_dominance(tau, span, power[k]) - cut[k]) * scale[k] * win)
                             dom[na] = d
-                            uu[na] = min(max(dt / dur[j], -0.5), 0.5) if hold_ends else dt / dur[j]
+                            uu[na] = min(max(dt / dur[j], -clamp), clamp)
                             kk[na] = k
                             total += d
                             na += 1
                     j += 1
-                scale = 1.0 / (epsilon + total) if normalised else 1.0
+                norm = 1.0 / (epsilon + total) if normalised else 1.0
                 cols[0] = 0
                 vals[0] = 1.0
                 n = 1
                 for a in range(na):
-                    x = dom[a] * scale
+                    x = dom[a] * norm
                     base = 1 + kk[a] * n_coef
                     for m in range(n_coef):
                         cols[n] = base + m
@@ -168,25 +198,26 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
 
 @njit(cache=True, parallel=True)
 def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
-              weight, order, truncation, epsilon, normalised, hold_ends, laplace, targets, gram, rhs,
-              n_chunks):
+              weight, offset, power, cut, scale, order, truncation, epsilon, normalised, clamp, lead, window,
+              targets, gram, rhs, n_chunks):
     """Add the DAM animeme-step normal equations to gram and rhs.
 
     Column 0 of the design is the rest pose (an intercept of ones); column
     1 + k * (order + 1) + m holds sum_{j: k(j)=k} Dhat_j(t) u_j**m. gram has
-    shape (G, P, P): G = 1 when every channel shares the spans and weights
-    (column 0 of span_before/after/weight is used), else G = C and gram[c] uses channel c's
-    spans. rhs (P, C) += Phi_c^T y_c.
+    shape (G, P, P): G = 1 when every channel shares the spans, weights and
+    offsets (column 0 of span_before/after/weight/offset is used), else G =
+    C and gram[c] uses channel c's. rhs (P, C) += Phi_c^T y_c.
     """
-    support = _class_support(span_before, span_after, truncation)
+    support, shift = _class_support(span_before, span_after, offset, truncation)
     n_utt = frame_offsets.shape[0] - 1
     bounds = _chunks(n_utt, n_chunks)
     grams = np.zeros((n_chunks,) + gram.shape)
     rhss = np.zeros((n_chunks,) + rhs.shape)
     for c in prange(n_chunks):
         _dam_gram_chunk(bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan,
-                        instance_offsets, span_before, span_after, weight, order, truncation, epsilon,
-                        normalised, hold_ends, laplace, targets, grams[c], rhss[c], support)
+                        instance_offsets, span_before, span_after, weight, offset, power, cut, scale, order,
+                        truncation, epsilon, normalised, clamp, lead, window, targets, grams[c], rhss[c], support,
+                        shift)
     for c in range(n_chunks):
         gram += grams[c]
         rhs += rhss[c]
@@ -194,22 +225,25 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
 
 @njit(cache=True)
 def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
-                    span_before, span_after, weight, rest, truncation, epsilon, normalised, hold_ends,
-                    laplace, want_lead, targets, pred, grad_before, grad_after, grad_weight, support):
+                    span_before, span_after, weight, offset, power, cut, scale, dcut, rest, truncation,
+                    epsilon, normalised, clamp, lead, window, want_lead, want_power, targets, pred, grad_before,
+                    grad_after, grad_weight, grad_offset, grad_power, support, shift):
     n_coef = coef.shape[1]
     n_channels = coef.shape[2]
     most = _max_instances(instance_offsets)
-    dom = np.zeros((most, n_channels))
+    dom = np.zeros((most, n_channels))  # D
+    d_span = np.zeros((most, n_channels))  # dD/dlog(sigma) of the side in use
+    d_off = np.zeros((most, n_channels))  # dD/d(offset)
+    d_pow = np.zeros((most, n_channels))  # dD/d(power)
+    before_side = np.zeros((most, n_channels), np.bool_)
     amp = np.empty((most, n_channels))
     slope = np.zeros((most, n_channels))
-    ratio = np.empty((most, n_channels))  # dt**2 / span**2
-    dts = np.empty(most)
     kk = np.empty(most, np.int64)
     loss = 0.0
-    lead = 0.0
+    lead_grad = 0.0  # dE/dlead (the parameter lead is the lead in mu)
     for q in range(q0, q1):
         j0, j1 = instance_offsets[q], instance_offsets[q + 1]
-        reach = _window_reach(dspan, j0, j1, support)
+        reach = _window_reach(dspan, j0, j1, support, shift)
         lo = j0
         for i in range(frame_offsets[q], frame_offsets[q + 1]):
             t = times[i]
@@ -220,48 +254,52 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
             while j < j1 and mu[j] <= t + reach:
                 dt = t - mu[j]
                 k = cls[j]
-                if abs(dt) > support[k] * dspan[j]:
+                win = _window_weight(t, mu[j], dur[j], lead, window)  # fixed: it follows the start
+                if win == 0.0 or abs(dt) > support[k] * dspan[j] + shift[k]:
                     j += 1
                     continue
+                p = power[k]
                 last_span = -1.0
-                last_d = 0.0
+                last_tau = math.nan
+                e = ds = do = dp = 0.0
                 any_inside = False
                 for c in range(n_channels):
-                    if dt <= 0.0:
-                        span = span_before[k, c] * dspan[j]
-                    else:
-                        span = span_after[k, c] * dspan[j]
-                    if span != last_span:
-                        last_span = span
-                        if abs(dt) <= truncation * span:
-                            last_d = _dominance(dt, span, 1.0 if laplace else 2.0)
+                    tau = dt - offset[k, c]
+                    before = tau <= 0.0
+                    span = (span_before[k, c] if before else span_after[k, c]) * dspan[j]
+                    if span != last_span or tau != last_tau:  # channels sharing both share the exp
+                        last_span, last_tau = span, tau
+                        if abs(tau) <= truncation * span:
+                            e, ds, do, dp = _unit_dominance(tau, span, p, cut[k], scale[k], dcut[k], want_power)
                         else:
-                            last_d = 0.0
-                    dom[na, c] = weight[k, c] * last_d
-                    # dlog(D)/dlog(sigma): dt^2 / span^2 (Gaussian), |dt| / span (Laplace)
-                    ratio[na, c] = abs(dt) / span if laplace else (dt * dt) / (span * span)
-                    any_inside = any_inside or last_d > 0.0
+                            e = ds = do = dp = 0.0
+                    w = weight[k, c] * win
+                    dom[na, c] = w * e
+                    d_span[na, c] = w * ds
+                    d_off[na, c] = w * do
+                    d_pow[na, c] = w * dp
+                    before_side[na, c] = before
+                    any_inside = any_inside or e > 0.0
                 if any_inside:
                     u = dt / dur[j]
-                    held = hold_ends and (u < -0.5 or u > 0.5)
+                    held = u < -clamp or u > clamp
                     if held:
-                        u = -0.5 if u < 0.0 else 0.5
+                        u = -clamp if u < 0.0 else clamp
                     if want_lead:
                         for c in range(n_channels):
-                            p = coef[k, n_coef - 1, c]
-                            dp = 0.0
+                            a_val = coef[k, n_coef - 1, c]
+                            a_slope = 0.0
                             for m in range(n_coef - 2, -1, -1):
-                                dp = dp * u + p
-                                p = p * u + coef[k, m, c]
-                            amp[na, c] = p
-                            slope[na, c] = 0.0 if held else dp / dur[j]
+                                a_slope = a_slope * u + a_val
+                                a_val = a_val * u + coef[k, m, c]
+                            amp[na, c] = a_val
+                            slope[na, c] = 0.0 if held else a_slope / dur[j]
                     else:
                         for c in range(n_channels):
                             amp[na, c] = coef[k, n_coef - 1, c]
                         for m in range(n_coef - 2, -1, -1):
                             for c in range(n_channels):
                                 amp[na, c] = amp[na, c] * u + coef[k, m, c]
-                    dts[na] = dt
                     kk[na] = k
                     na += 1
                 j += 1
@@ -271,10 +309,10 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                 for a in range(na):
                     numerator += dom[a, c] * amp[a, c]
                     denominator += dom[a, c]
-                offset = numerator / denominator if normalised else numerator
-                w = rest[c] + offset
-                pred[i, c] = w
-                r = w - targets[i, c]
+                mix = numerator / denominator if normalised else numerator
+                value = rest[c] + mix
+                pred[i, c] = value
+                r = value - targets[i, c]
                 loss += r * r
                 gw = 2.0 * r
                 if gw == 0.0:
@@ -284,56 +322,61 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                     d = dom[a, c]
                     if d == 0.0:
                         continue
-                    if normalised:
-                        dwdd = (amp[a, c] - offset) * inv
+                    ka = kk[a]
+                    dedd = gw * ((amp[a, c] - mix) * inv if normalised else amp[a, c])  # dE/dD
+                    grad_weight[ka, c] += dedd * d  # dD/dlog(weight) = D
+                    if before_side[a, c]:
+                        grad_before[ka, c] += dedd * d_span[a, c]
                     else:
-                        dwdd = amp[a, c]
-                    gd = gw * dwdd * d  # dD/dlog(weight) = D
-                    grad_weight[kk[a], c] += gd
-                    g = gd * ratio[a, c]  # dD/dlog(sigma) = D dt^2 / span^2
-                    if dts[a] <= 0.0:
-                        grad_before[kk[a], c] += g
-                    else:
-                        grad_after[kk[a], c] += g
+                        grad_after[ka, c] += dedd * d_span[a, c]
+                    grad_offset[ka, c] += dedd * d_off[a, c]
+                    if want_power:
+                        grad_power[ka] += dedd * d_pow[a, c]
                     if want_lead:
-                        # d(dt)/d(lead) = 1, dD/d(dt) = -D dt / span^2, dA/d(dt) = A'(u) / dur
-                        if dts[a] != 0.0:
-                            lead -= g / dts[a]
-                        lead += gw * d * slope[a, c] * inv
-    return loss, lead
+                        # the lead moves the centre earlier: dtau/dlead = 1 = -dtau/doffset,
+                        # and the animeme's u by 1 / dur (unless held)
+                        lead_grad += -dedd * d_off[a, c] + gw * d * slope[a, c] * inv
+    return loss, lead_grad
 
 
 @njit(cache=True, parallel=True)
 def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
-              span_after, weight, rest, truncation, epsilon, normalised, hold_ends, laplace, want_lead,
-              targets, pred, grad_before, grad_after, grad_weight, grad_lead, n_chunks):
+              span_after, weight, offset, power, cut, scale, dcut, rest, truncation, epsilon, normalised, clamp,
+              lead, window, want_lead, want_power, targets, pred, grad_before, grad_after, grad_weight,
+              grad_offset, grad_power, grad_lead, n_chunks):
     """Squared error of DAM against targets, its prediction and gradients.
 
     Returns sum (w - y)**2 and writes pred (T, C); adds dE/dlog(sigma) to
-    grad_before/grad_after (K, C) (the span used at dt <= 0 / dt > 0),
-    dE/dlog(weight) to grad_weight (K, C) and,
-    when want_lead, dE/dlead to grad_lead[0] (lead shifts every centre
-    earlier). The truncation edge is held fixed (its jump is not
-    differentiated).
+    grad_before/grad_after (K, C) (the span used at tau <= 0 / tau > 0),
+    dE/dlog(weight) to grad_weight (K, C), dE/d(offset) to grad_offset
+    (K, C), when want_power dE/d(power) to grad_power (K,) and, when
+    want_lead, dE/dlead to grad_lead[0] (lead shifts every centre earlier).
+    Without a taper the truncation edge is held fixed (its jump is not
+    differentiated); with one the dominance is continuous there.
     """
-    support = _class_support(span_before, span_after, truncation)
+    support, shift = _class_support(span_before, span_after, offset, truncation)
     n_utt = frame_offsets.shape[0] - 1
     bounds = _chunks(n_utt, n_chunks)
     befores = np.zeros((n_chunks,) + grad_before.shape)
     afters = np.zeros((n_chunks,) + grad_after.shape)
     weights = np.zeros((n_chunks,) + grad_weight.shape)
+    offsets = np.zeros((n_chunks,) + grad_offset.shape)
+    powers = np.zeros((n_chunks,) + grad_power.shape)
     losses = np.zeros(n_chunks)
     leads = np.zeros(n_chunks)
     for c in prange(n_chunks):
         losses[c], leads[c] = _dam_loss_chunk(
             bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan, instance_offsets,
-            coef, span_before, span_after, weight, rest, truncation, epsilon, normalised, hold_ends,
-            laplace, want_lead, targets, pred, befores[c], afters[c], weights[c], support)
+            coef, span_before, span_after, weight, offset, power, cut, scale, dcut, rest, truncation, epsilon,
+            normalised, clamp, lead, window, want_lead, want_power, targets, pred, befores[c], afters[c],
+            weights[c], offsets[c], powers[c], support, shift)
     loss = 0.0
     for c in range(n_chunks):
         grad_before += befores[c]
         grad_after += afters[c]
         grad_weight += weights[c]
+        grad_offset += offsets[c]
+        grad_power += powers[c]
         grad_lead[0] += leads[c]
         loss += losses[c]
     return loss

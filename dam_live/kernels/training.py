@@ -15,12 +15,16 @@ is described in :mod:`._training`.
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
 import numpy as np
 
 from ..errors import TrainingError
 from ._training import _cholesky_solve, _class_support, _dam_gram, _dam_gram_chunk, _dam_loss, _dam_loss_chunk
 
 __all__ = [
+    "DamLoss",
     "cholesky_solve",
     "train_dam_gram",
     "train_dam_loss",
@@ -86,13 +90,42 @@ def cholesky_solve(a, b):
     return x[:, 0] if vector else x
 
 
+def _dominance_params(span_before, weight, offset, power, taper, truncation):
+    """The general dominance's arrays as the kernels take them: weight and
+    offset (K, C) (ones / zeros when None), power (K,) (2: the Gaussian), and
+    the taper's cut = g(truncation), scale = 1 / (1 - cut) and dcut/dpower (K,)
+    (0, 1, 0 without a taper)."""
+    K = span_before.shape[0]
+    weight = np.ones_like(span_before) if weight is None else _f64(weight, 2)
+    offset = np.zeros_like(span_before) if offset is None else _f64(offset, 2)
+    power = np.full(K, 2.0) if power is None else np.array(np.broadcast_to(np.asarray(power, np.float64), (K,)))
+    if weight.shape != span_before.shape or offset.shape != span_before.shape:
+        raise TrainingError(f"weight and offset must have the spans' shape {span_before.shape}")
+    if not np.all((power >= 0.5) & (power <= 4.0)):
+        raise TrainingError(f"dominance powers must be in [0.5, 4], got {power.tolist()}")
+    if taper:
+        tp = float(truncation) ** power
+        cut = np.exp(-tp / power)
+        dcut = cut * (tp / power) * (1.0 / power - np.log(float(truncation)))
+        scale = 1.0 / (1.0 - cut)
+    else:
+        cut, scale, dcut = np.zeros(K), np.ones(K), np.zeros(K)
+    return weight, offset, power, cut, scale, dcut
+
+
 def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
-                   *, order, truncation, epsilon, normalised, targets, channel_shared, weight=None,
-                   hold_ends=False, laplace=False):
-    """Normal equations of the DAM animeme step (see :func:`._training._dam_gram`);
-    *weight* (K, C) are the dominance weights (default ones), *hold_ends*
-    clamps the normalised time to [-1/2, 1/2], *laplace* makes the
-    dominance exponential.
+                   *, order, truncation, epsilon, normalised, targets, channel_shared, weight=None, offset=None,
+                   power=None, taper=False, clamp=math.inf, window=math.inf, lead=0.0):
+    """Normal equations of the DAM animeme step (see :func:`._training._dam_gram`).
+
+    The dominance is the model's general one (:mod:`dam_live.model`):
+    *weight* and *offset* (seconds) [shape=(K, C)] (default ones, zeros),
+    *power* the shape exponent per class (a number or (K,); default 2, the
+    Gaussian), *taper* (to zero at the truncation), *clamp* the bound of
+    the animeme's normalised time (inf: none; 1/2 holds its end values), and
+    *window* the anticipation limit (seconds before an instance's start,
+    ``mu + lead - dur / 2``, that it first counts; inf: none; *lead* is the
+    lead already subtracted from *mu*, so the window follows the start).
 
     Returns
     -------
@@ -104,59 +137,63 @@ def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     mu = _f64(mu, 1)
     _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
     span_before, span_after = _f64(span_before, 2), _f64(span_after, 2)
-    weight = np.ones_like(span_before) if weight is None else _f64(weight, 2)
+    weight, offset, power, cut, scale, _ = _dominance_params(span_before, weight, offset, power, taper, truncation)
     n_params = 1 + span_before.shape[0] * (order + 1)
     groups = 1 if channel_shared else targets.shape[1]
     gram = np.zeros((groups, n_params, n_params))
     rhs = np.zeros((n_params, targets.shape[1]))
     args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets,
-            span_before, span_after, weight, int(order), float(truncation), float(epsilon),
-            bool(normalised), bool(hold_ends), bool(laplace), targets, gram, rhs)
+            span_before, span_after, weight, offset, power, cut, scale, int(order), float(truncation),
+            float(epsilon), bool(normalised), float(clamp), float(lead), float(window), targets, gram, rhs)
     if _serial(*targets.shape):
         _dam_gram_chunk(0, frame_offsets.shape[0] - 1, *args,
-                        _class_support(span_before, span_after, float(truncation)))
+                        *_class_support(span_before, span_after, offset, float(truncation)))
     else:
         _dam_gram(*args, _n_chunks(frame_offsets.shape[0] - 1))
     return gram, rhs
 
 
+class DamLoss(NamedTuple):
+    """What :func:`train_dam_loss` returns (gradients of the squared error E)."""
+
+    loss: float
+    pred: np.ndarray  # [shape=(T, C)]
+    grad_before: np.ndarray  # [shape=(K, C)], dE/dlog(sigma) where tau <= 0
+    grad_after: np.ndarray  # [shape=(K, C)], dE/dlog(sigma_after) where tau > 0
+    grad_lead: float  # dE/dlead, per second (0 unless want_lead)
+    grad_weight: np.ndarray  # [shape=(K, C)], dE/dlog(weight)
+    grad_offset: np.ndarray  # [shape=(K, C)], dE/d(offset), per second
+    grad_power: np.ndarray  # [shape=(K,)], dE/d(power) (zeros unless want_power)
+
+
 def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
                    span_after, rest, *, truncation, epsilon, normalised, targets, want_lead=True,
-                   weight=None, want_weight=False, hold_ends=False, laplace=False):
-    """DAM squared error, prediction and gradients (see :func:`._training._dam_loss`);
-    *weight* (K, C) are the dominance weights (default ones), *hold_ends*
-    clamps the normalised time to [-1/2, 1/2], *laplace* makes the
-    dominance exponential.
-
-    Returns
-    -------
-    loss : float
-    pred : np.ndarray [shape=(T, C)]
-    grad_before, grad_after : np.ndarray [shape=(K, C)], dE/dlog(sigma)
-    grad_lead : float, dE/dlead (per second; 0 unless want_lead)
-    grad_weight : np.ndarray [shape=(K, C)], dE/dlog(weight); only returned,
-        as a sixth item, when want_weight
-    """
+                   weight=None, offset=None, power=None, taper=False, clamp=math.inf, window=math.inf,
+                   lead=0.0, want_power=False) -> DamLoss:
+    """DAM squared error, prediction and gradients (see :func:`._training._dam_loss`),
+    with the general dominance of :func:`train_dam_gram`."""
     times, targets, coef = _f64(times, 1), _f64(targets, 2), _f64(coef, 3)
     frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
     mu = _f64(mu, 1)
     _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
     pred = np.empty_like(targets)
-    grad_before = np.zeros((coef.shape[0], coef.shape[2]))
-    grad_after = np.zeros_like(grad_before)
     span_before, span_after = _f64(span_before, 2), _f64(span_after, 2)
-    weight = np.ones_like(span_before) if weight is None else _f64(weight, 2)
-    grad_weight = np.zeros_like(grad_before)
+    weight, offset, power, cut, scale, dcut = _dominance_params(
+        span_before, weight, offset, power, taper, truncation
+    )
+    grads = [np.zeros((coef.shape[0], coef.shape[2])) for _ in range(4)]  # before, after, weight, offset
+    grad_power = np.zeros(coef.shape[0])
     args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets, coef,
-            span_before, span_after, weight, _f64(rest, 1), float(truncation), float(epsilon),
-            bool(normalised), bool(hold_ends), bool(laplace), bool(want_lead), targets, pred, grad_before,
-            grad_after, grad_weight)
+            span_before, span_after, weight, offset, power, cut, scale, dcut, _f64(rest, 1), float(truncation),
+            float(epsilon), bool(normalised), float(clamp), float(lead), float(window), bool(want_lead),
+            bool(want_power), targets, pred,
+            *grads, grad_power)
     if _serial(*targets.shape):
         loss, lead = _dam_loss_chunk(0, frame_offsets.shape[0] - 1, *args,
-                                     _class_support(span_before, span_after, float(truncation)))
+                                     *_class_support(span_before, span_after, offset, float(truncation)))
     else:
         grad_lead = np.zeros(1)
         loss = _dam_loss(*args, grad_lead, _n_chunks(frame_offsets.shape[0] - 1))
         lead = grad_lead[0]
-    result = (loss, pred, grad_before, grad_after, float(lead))
-    return result + (grad_weight,) if want_weight else result
+    before, after, weight_grad, offset_grad = grads
+    return DamLoss(float(loss), pred, before, after, float(lead), weight_grad, offset_grad, grad_power)

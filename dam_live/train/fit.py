@@ -374,6 +374,9 @@ class _Problem:
         self.M = s["order"]
         self.s = s
         self.normalised = s["output_form"] == "normalised"
+        hold = s["hold_ends"]
+        self.clamp = math.inf if hold is False else (0.5 if hold is True else float(hold))
+        self.power = 1.0 if s["dominance"] == "exponential" else 2.0
         self.penalty = np.full(1 + self.K * (self.M + 1), float(s["ridge"]))
         self.penalty[0] = 0.0  # the rest pose is not penalised
         self.fixed_rest = None
@@ -398,7 +401,7 @@ class _Problem:
             p.times, p.frame_offsets, self.cls, p.centre - lead, p.dur, p.dspan, p.instance_offsets,
             before, after, order=self.M, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
             normalised=self.normalised, targets=p.targets, channel_shared=shared, weight=weight,
-            hold_ends=bool(self.s["hold_ends"]), laplace=self.s["dominance"] == "exponential",
+            clamp=self.clamp, power=self.power,
         )
         solution = np.empty_like(rhs)
         for g in range(gram.shape[0]):
@@ -434,8 +437,7 @@ class _Problem:
             p.times, p.frame_offsets, self.cls, p.centre - lead, p.dur, p.dspan, p.instance_offsets,
             coef, before, after, rest, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
             normalised=self.normalised, targets=p.targets, want_lead=bool(self.s["learn_lead"]),
-            weight=weight, want_weight=True, hold_ends=bool(self.s["hold_ends"]),
-            laplace=self.s["dominance"] == "exponential",
+            weight=weight, clamp=self.clamp, power=self.power,
         )
 
     def ridge_term(self, coef: np.ndarray) -> float:
@@ -558,8 +560,8 @@ def _fit_alternating(problem, spans, x, lower, upper, s, progress):
 
             def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
                 b, a, l, w = spans.unpack(z, s["lead"])
-                loss, _, gb, ga, gl, gw = problem.loss(coef, rest, b, a, l, w)
-                return loss + penalty, spans.pack_gradient(gb, ga, gl, gw)
+                r = problem.loss(coef, rest, b, a, l, w)
+                return r.loss + penalty, spans.pack_gradient(r.grad_before, r.grad_after, r.grad_lead, r.grad_weight)
 
             result = minimize(
                 objective, x, jac=True, method="L-BFGS-B", bounds=spans.bounds,
@@ -595,8 +597,8 @@ def _fit_projected(problem, spans, x, lower, upper, s, progress):
     def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
         b, a, l, w = spans.unpack(z, s["lead"])
         coef, rest = problem.animeme_step(b, a, l, w)
-        loss, _, gb, ga, gl, gw = problem.loss(coef, rest, b, a, l, w)
-        return loss + problem.ridge_term(coef), spans.pack_gradient(gb, ga, gl, gw)
+        r = problem.loss(coef, rest, b, a, l, w)
+        return r.loss + problem.ridge_term(coef), spans.pack_gradient(r.grad_before, r.grad_after, r.grad_lead, r.grad_weight)
 
     history: list[float] = [objective(x)[0]]
     limit = s["max_rounds"] * s["dominance_iterations"]
@@ -782,7 +784,7 @@ def fit_dam(
     span_before, span_after = model.span_arrays()
     loss = problem.loss(
         model.coefficients, model.rest_pose, span_before, span_after, model.lead, model.weight_array()
-    )[0]
+    ).loss
     train_rmse = math.sqrt(loss / packed.targets.size)
     info["train_rmse"] = round(train_rmse, 6)
     meta["training"] = {**dict(meta.get("training", {})), **info}
