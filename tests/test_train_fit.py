@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 
 from dam_live.errors import TrainingError
 from dam_live.io.capture import Utterance
-from dam_live.model import DamModel, load_model
+from dam_live.model import DamModel, default_fallbacks, load_model
 from dam_live.synth import synthesize
 from dam_live.train.fit import (
     FIT_DEFAULTS,
@@ -227,3 +228,73 @@ def test_bad_input_raises_training_errors(rng):
         fit_dam([bad], channels=list(CHANNELS))
     with pytest.raises(TrainingError, match="min_frames|no phoneme"):
         fit_dam(utterances, channels=list(CHANNELS), min_frames=10**9)
+
+
+# -- the general dominance: offsets, shape exponents, tapers, a Cohen-Massaro start, a lookahead --------------
+
+
+def test_offsets_and_shape_exponents_are_recovered(rng):
+    true = _true_model(rng, form="normalised").replace(
+        offset=rng.uniform(-0.03, 0.03, len(CLASSES)), power=rng.uniform(1.2, 2.6, len(CLASSES)), taper=True
+    )
+    utterances = _utterances(rng, true)
+    result = _fit(utterances, true, offsets="class", learn_power=True, taper=True, power_bounds=(0.8, 3.0))
+    fitted = result.model
+    assert fitted.taper and fitted.offset.shape == (len(CLASSES),) and np.shape(fitted.power) == (len(CLASSES),)
+    for u in utterances[:3]:
+        np.testing.assert_allclose(synthesize(fitted, u.events, u.times), u.values, atol=2e-3)
+    np.testing.assert_allclose(fitted.offset, _by_class(true, fitted, true.offset), atol=5e-3)
+    # Without offsets and shapes the same data is fitted worse: they carry information.
+    plain = _fit(utterances, true, taper=True).model
+    assert result.train_rmse < 0.5 * plain.metadata["training"]["train_rmse"]
+
+
+def test_a_fit_from_cohen_massaro_ends_at_or_below_it(rng):
+    from dam_live.train.baselines import CohenMassaro, fit_cohen_massaro
+
+    K, C = len(CLASSES), len(CHANNELS)
+    truth = CohenMassaro(
+        CHANNELS, CLASSES, default_fallbacks(CLASSES), alpha=rng.uniform(0.5, 2.0, (K, C)),
+        theta_back=rng.uniform(8, 30, (K, C)), theta_fwd=rng.uniform(8, 30, (K, C)),
+        offset=rng.uniform(-0.03, 0.03, (K, C)), target=rng.uniform(0.0, 0.6, (K, C)),
+    )
+    skeletons = _utterances(rng, _true_model(rng), n=10, fps=25.0)
+    noise = lambda u: rng.normal(0, 0.02, u.values.shape)  # noqa: E731
+    data = [Utterance(u.uid, u.events, u.times, truth.predict(u) + noise(u), CHANNELS) for u in skeletons]
+    cm = fit_cohen_massaro(data, channels=CHANNELS, classes=CLASSES, fallbacks=default_fallbacks(CLASSES),
+                           max_iterations=60, max_shared_iterations=30)
+    cm_loss = sum(float(np.sum((cm.predict(u) - u.values) ** 2)) for u in data)
+    settings = dict(order=0, output_form="normalised", ridge=1e-9, truncation=12.0, epsilon=1e-9, taper=True,
+                    duration_exponent=0.0, power=1.0, per_channel_spans=True, per_channel_weights=True,
+                    offsets="channel", sigma_bounds=(0.01, 20.0), min_frames=1, significant_digits=None,
+                    max_rounds=2)
+    result = fit_dam(data, channels=list(CHANNELS), start=cm, **settings)
+    info = result.model.metadata["training"]
+    assert info["start"] == "cohen_massaro"
+    # at its start the DAM family is Cohen-Massaro (up to the taper at 12 spans and epsilon) ...
+    assert info["start_objective"] == pytest.approx(cm_loss, rel=1e-3)
+    # ... and the search only goes down from there
+    dam_loss = sum(float(np.sum((synthesize(result.model, u.events, u.times) - u.values) ** 2)) for u in data)
+    assert dam_loss <= cm_loss * (1 + 1e-6)
+    # with polynomial animemes it does better than Cohen-Massaro's constant targets
+    richer = fit_dam(data, channels=list(CHANNELS), start=cm, **{**settings, "order": 2, "hold_ends": 1.5})
+    assert richer.train_rmse < math.sqrt(cm_loss / sum(u.values.size for u in data))
+
+
+def test_a_fit_for_a_lookahead_streams_exactly_its_offline_output(rng):
+    from dam_live.stream import StreamingEvaluator
+
+    true = _true_model(rng, form="normalised")
+    utterances = _utterances(rng, true, n=6)
+    fitted = _fit(utterances, true, anticipation_limit=0.08, taper=True, max_rounds=3).model
+    assert fitted.anticipation_limit == 0.08 and fitted.anticipation() <= 0.08
+    u = utterances[0]
+    stream = StreamingEvaluator(fitted)
+    frames, pushed = [], 0
+    for t in u.times:
+        while pushed < len(u.events) and u.events[pushed].start - 0.08 <= t:
+            stream.push(u.events[pushed])
+            pushed += 1
+        frames.append(stream.frame(t))
+    np.testing.assert_allclose(np.array(frames), synthesize(fitted, u.events, u.times), atol=1e-9)
+    assert stream.stats["late"] == 0

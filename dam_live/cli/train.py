@@ -38,7 +38,8 @@ DEFAULTS = {
     "lead": 0.0, "min_frames": 25, "max_rounds": 30, "tolerance": 1e-5, "significant_digits": 7,
     "separate_spans": True, "per_channel_spans": False, "learn_lead": False,
     "learn_weights": False, "per_channel_weights": False, "hold_ends": False, "dominance": "gaussian",
-    "fix_rest": False,
+    "fix_rest": False, "power": None, "learn_power": False, "offsets": None, "taper": False,
+    "duration_exponent": 1.0, "anticipation_limit": None,
 }
 
 
@@ -95,13 +96,50 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(give it --truncation 8) (default: gaussian)",
     )
     parser.add_argument(
+        "--power", type=float, metavar="P",
+        help="dominance shape exponent p of exp(-x**p / p): 2 is the Gaussian, 1 Cohen-Massaro's "
+        "exponential (overrides --dominance)",
+    )
+    parser.add_argument("--learn-power", action="store_true", help="fit the shape exponent of each class")
+    parser.add_argument(
+        "--offsets", choices=("none", "class", "channel"), default="none",
+        help="fit dominance centre offsets, per class or per class and channel (default: none)",
+    )
+    parser.add_argument(
+        "--taper", action="store_true",
+        help="every dominance reaches zero continuously at the truncation (no jumps in the output)",
+    )
+    parser.add_argument(
+        "--duration-exponent", type=float, default=D["duration_exponent"], metavar="BETA",
+        help="spans follow the capped duration to this power: 1 = DAM (default), 0 = fixed spans in "
+        "seconds, as Cohen-Massaro's",
+    )
+    parser.add_argument(
+        "--lookahead", type=float, metavar="SECONDS",
+        help="fit for a live lookahead: no phoneme influences the face more than this before it starts, "
+        "so streaming with this lookahead gives exactly the offline output (the fit sees what a "
+        "live stream will see)",
+    )
+    parser.add_argument(
+        "--start", choices=("spans", "cohen-massaro"), default="spans",
+        help="where the dominance search starts: every span at its start value (default), or a "
+        "Cohen-Massaro model fitted on the same utterances first (use with --power 1 --duration-exponent 0 "
+        "--per-channel-spans --weights channel --offsets channel: that DAM family contains Cohen-Massaro)",
+    )
+    parser.add_argument(
+        "--baselines", metavar="FILE",
+        help="with --start cohen-massaro: reuse the Cohen-Massaro of this 'dam-live eval --baselines' file "
+        "when it was fitted on the same utterances",
+    )
+    parser.add_argument(
         "--fix-rest", action="store_true",
         help="rest pose = the mean recorded pose of the silence frames (not fitted): the face an idle "
         "stream shows",
     )
     parser.add_argument(
-        "--hold-ends", action="store_true",
-        help="animemes hold their end values outside their phoneme instead of extrapolating the polynomial",
+        "--hold-ends", nargs="?", const=True, default=False, type=float, metavar="H",
+        help="animemes hold their end values outside their phoneme instead of extrapolating the "
+        "polynomial; with H, the normalised time is clamped to [-H, H] (phoneme durations) instead of [-1/2, 1/2]",
     )
     parser.add_argument("--learn-lead", action="store_true", help="fit the lead time (seconds the mouth leads the audio)")
     parser.add_argument("--lead", type=float, default=D["lead"], metavar="SECONDS", help="lead time, or its start value")
@@ -158,11 +196,15 @@ def run(args: argparse.Namespace) -> int:
         metadata["name"] = args.name
     if args.credit:
         metadata["credit"] = args.credit
+    start = None
+    if args.start == "cohen-massaro":
+        start = _cohen_massaro_start(utterances, args, progress)
     result = fit_dam(
         utterances,
         channels=args.channels,
         progress=progress,
         metadata=metadata,
+        start=start,
         order=args.order,
         output_form=args.form,
         ridge=args.ridge,
@@ -175,6 +217,12 @@ def run(args: argparse.Namespace) -> int:
         per_channel_weights=args.weights == "channel",
         hold_ends=args.hold_ends,
         dominance=args.dominance,
+        power=args.power,
+        learn_power=args.learn_power,
+        offsets=None if args.offsets == "none" else args.offsets,
+        taper=args.taper,
+        duration_exponent=args.duration_exponent,
+        anticipation_limit=args.lookahead,
         fix_rest=args.fix_rest,
         lead=args.lead,
         min_frames=args.min_frames,
@@ -203,3 +251,29 @@ def run(args: argparse.Namespace) -> int:
     )
     print(f"dam-live train: wrote {args.out}", file=err)
     return 0
+
+
+def _cohen_massaro_start(utterances, args: argparse.Namespace, progress: bool):
+    """The Cohen-Massaro model to start from: from --baselines when it was fitted on
+    exactly these utterances and channels, else fitted now (as 'dam-live eval' fits it)."""
+    from ..errors import ConfigError
+    from ..train.baselines import fit_cohen_massaro, load_baselines
+    from ..train.channels import resolve_channels
+    from ..train.fit import choose_classes, common_channels, pack_utterances
+
+    channels = resolve_channels(args.channels, common_channels(utterances))
+    classes, fallbacks, _ = choose_classes(pack_utterances(utterances, channels), min_frames=args.min_frames)
+    if args.baselines:
+        try:
+            fitted, uids = load_baselines(args.baselines)
+        except OSError as error:
+            raise ConfigError(f"--baselines {args.baselines}: {error}") from None
+        cm = fitted.get("cohen_massaro")
+        same = cm is not None and sorted(uids) == sorted(u.uid for u in utterances)
+        if same and tuple(cm.channels) == tuple(channels) and tuple(cm.classes) == tuple(classes):
+            print(f"dam-live train: starting from the Cohen-Massaro of {args.baselines}", file=sys.stderr)
+            return cm
+        print(f"dam-live train: {args.baselines} was fitted on other utterances or channels: fitting "
+              "Cohen-Massaro again", file=sys.stderr)
+    print("dam-live train: fitting Cohen-Massaro to start from", file=sys.stderr)
+    return fit_cohen_massaro(utterances, channels=channels, classes=classes, fallbacks=fallbacks, progress=progress)

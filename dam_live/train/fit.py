@@ -88,6 +88,14 @@ FIT_DEFAULTS: dict[str, Any] = {
     "weight_bounds": (0.01, 100.0),
     "hold_ends": False,
     "dominance": "gaussian",
+    "power": None,
+    "learn_power": False,
+    "power_bounds": (0.7, 3.0),
+    "offsets": None,
+    "offset_bounds": (-0.15, 0.15),
+    "taper": False,
+    "duration_exponent": 1.0,
+    "anticipation_limit": None,
     "fix_rest": False,
     "lead": 0.0,
     "lead_bounds": (-0.2, 0.2),
@@ -175,22 +183,27 @@ def common_channels(utterances: Sequence[Utterance]) -> tuple[str, ...]:
     return tuple(c for c in utterances[0].channels if c in shared)
 
 
-def _identity_model(duration_cap: float) -> DamModel:
+def _identity_model(duration_cap: float, duration_exponent: float = 1.0) -> DamModel:
     # One class per canonical phoneme: class index == phoneme index.
     return DamModel(
         channels=("x",), classes=PHONEMES, order=0, coefficients=np.zeros((len(PHONEMES), 1, 1)),
-        sigma=np.ones(len(PHONEMES)), duration_cap=duration_cap,
+        sigma=np.ones(len(PHONEMES)), duration_cap=duration_cap, duration_exponent=duration_exponent,
     )
 
 
 def pack_utterances(
-    utterances: Sequence[Utterance], channels: Sequence[str], *, duration_cap: float = 0.3
+    utterances: Sequence[Utterance],
+    channels: Sequence[str],
+    *,
+    duration_cap: float = 0.3,
+    duration_exponent: float = 1.0,
 ) -> Packed:
     """Pack utterances for the training kernels, with the evaluator's event policy.
 
     Segments come from :func:`dam_live.timeline.resolve_segments` (gaps
     filled with silence, overlaps clipped), so training sees the instances
-    synthesis will use.
+    synthesis will use; span durations follow *duration_cap* and
+    *duration_exponent* (:meth:`dam_live.model.DamModel.span_duration`).
 
     Raises
     ------
@@ -198,7 +211,7 @@ def pack_utterances(
         An utterance lacks a channel, has no events, non-finite values, or
         its times are not increasing.
     """
-    identity = _identity_model(duration_cap)
+    identity = _identity_model(duration_cap, duration_exponent)
     times, targets, frame_counts = [], [], [0]
     phoneme, centre, dur, dspan, counts = [], [], [], [], [0]
     frame_phoneme, frame_duration = [], []
@@ -321,9 +334,10 @@ def fit_settings(model: DamModel) -> dict[str, Any]:
         settings.update(
             order=model.order, output_form=model.output_form, truncation=model.truncation,
             duration_cap=model.duration_cap, epsilon=model.epsilon, hold_ends=model.hold_ends,
-            dominance=model.dominance,
+            dominance=model.dominance, taper=model.taper, duration_exponent=model.duration_exponent,
+            anticipation_limit=model.anticipation_limit,
         )
-    for key in ("sigma_bounds", "lead_bounds", "weight_bounds"):
+    for key in ("sigma_bounds", "lead_bounds", "weight_bounds", "power_bounds", "offset_bounds"):
         settings[key] = tuple(settings[key])
     return settings
 
@@ -338,6 +352,31 @@ def _check_settings(s: Mapping[str, Any]) -> None:
         raise bad("output_form", f"expected one of {OUTPUT_FORMS}")
     if s["dominance"] not in ("gaussian", "exponential"):
         raise bad("dominance", "expected 'gaussian' or 'exponential'")
+    low, high = s["power_bounds"]
+    if not (0.5 <= low <= high <= 4.0):
+        raise bad("power_bounds", "expected 0.5 <= low <= high <= 4")
+    if s["power"] is not None:
+        if isinstance(s["power"], bool) or not isinstance(s["power"], (int, float)) or not low <= s["power"] <= high:
+            raise bad("power", f"expected None or a number in power_bounds ({low}, {high})")
+        if s["dominance"] != "gaussian":
+            raise bad("power", "give power or dominance='exponential', not both (exponential is power 1)")
+    if s["offsets"] not in (None, "class", "channel"):
+        raise bad("offsets", "expected None, 'class' or 'channel'")
+    low, high = s["offset_bounds"]
+    if not (-0.5 <= low <= 0.0 <= high <= 0.5):
+        raise bad("offset_bounds", "expected -0.5 <= low <= 0 <= high <= 0.5 seconds")
+    if not isinstance(s["taper"], bool):
+        raise bad("taper", "expected True or False")
+    beta = s["duration_exponent"]
+    if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not 0.0 <= beta <= 1.0:
+        raise bad("duration_exponent", "expected a number in [0, 1]")
+    hold = s["hold_ends"]
+    if not isinstance(hold, bool) and not (isinstance(hold, (int, float)) and math.isfinite(hold) and hold > 0):
+        raise bad("hold_ends", "expected True, False or a clamp h > 0")
+    limit = s["anticipation_limit"]
+    if limit is not None and not (isinstance(limit, (int, float)) and not isinstance(limit, bool)
+                                  and math.isfinite(limit) and limit > 0):
+        raise bad("anticipation_limit", "expected None or seconds > 0")
     for name in ("truncation", "duration_cap", "epsilon", "sigma_init", "tolerance"):
         if not (isinstance(s[name], (int, float)) and math.isfinite(s[name]) and s[name] > 0):
             raise bad(name, "expected a finite number > 0")
@@ -363,6 +402,24 @@ def _check_settings(s: Mapping[str, Any]) -> None:
         raise bad("significant_digits", "expected None or an integer 3-17")
 
 
+class Dominance(NamedTuple):
+    """Every dominance parameter of a fit in full: what the kernels take.
+
+    before, after : np.ndarray [shape=(K, C)], spans (sigma) for tau <= 0 / tau > 0
+    weight : np.ndarray [shape=(K, C)], dominance weights
+    offset : np.ndarray [shape=(K, C), seconds], centre offsets
+    power : np.ndarray [shape=(K,)], shape exponents p
+    lead : float, seconds
+    """
+
+    before: np.ndarray
+    after: np.ndarray
+    weight: np.ndarray
+    offset: np.ndarray
+    power: np.ndarray
+    lead: float
+
+
 class _Problem:
     """The packed data plus the fixed settings of one fit."""
 
@@ -376,7 +433,7 @@ class _Problem:
         self.normalised = s["output_form"] == "normalised"
         hold = s["hold_ends"]
         self.clamp = math.inf if hold is False else (0.5 if hold is True else float(hold))
-        self.power = 1.0 if s["dominance"] == "exponential" else 2.0
+        self.window = math.inf if s["anticipation_limit"] is None else float(s["anticipation_limit"])
         self.penalty = np.full(1 + self.K * (self.M + 1), float(s["ridge"]))
         self.penalty[0] = 0.0  # the rest pose is not penalised
         self.fixed_rest = None
@@ -389,19 +446,19 @@ class _Problem:
                 raise TrainingError("fix_rest needs frames labelled silence (sil) in the data")
             self.fixed_rest = packed.targets[silent].mean(axis=0)
 
-    # spans: (K, C) arrays before/after, lead: seconds
-    def animeme_step(
-        self, before: np.ndarray, after: np.ndarray, lead: float, weight: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        p = self.p
-        shared = bool(
-            np.all(before == before[:, :1]) and np.all(after == after[:, :1]) and np.all(weight == weight[:, :1])
+    def _dominance_options(self, d: Dominance) -> dict[str, Any]:
+        return dict(
+            weight=d.weight, offset=d.offset, power=d.power, taper=bool(self.s["taper"]), clamp=self.clamp,
+            window=self.window, lead=float(d.lead),
         )
+
+    def animeme_step(self, d: Dominance) -> tuple[np.ndarray, np.ndarray]:
+        p = self.p
+        shared = all(bool(np.all(a == a[:, :1])) for a in (d.before, d.after, d.weight, d.offset))
         gram, rhs = train_dam_gram(
-            p.times, p.frame_offsets, self.cls, p.centre - lead, p.dur, p.dspan, p.instance_offsets,
-            before, after, order=self.M, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
-            normalised=self.normalised, targets=p.targets, channel_shared=shared, weight=weight,
-            clamp=self.clamp, power=self.power,
+            p.times, p.frame_offsets, self.cls, p.centre - d.lead, p.dur, p.dspan, p.instance_offsets,
+            d.before, d.after, order=self.M, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
+            normalised=self.normalised, targets=p.targets, channel_shared=shared, **self._dominance_options(d),
         )
         solution = np.empty_like(rhs)
         for g in range(gram.shape[0]):
@@ -431,13 +488,13 @@ class _Problem:
         coef = np.ascontiguousarray(solution[1:].reshape(self.K, self.M + 1, self.C))
         return coef, rest
 
-    def loss(self, coef, rest, before, after, lead, weight):
+    def loss(self, coef: np.ndarray, rest: np.ndarray, d: Dominance, *, want_power: bool = False):
         p = self.p
         return train_dam_loss(
-            p.times, p.frame_offsets, self.cls, p.centre - lead, p.dur, p.dspan, p.instance_offsets,
-            coef, before, after, rest, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
+            p.times, p.frame_offsets, self.cls, p.centre - d.lead, p.dur, p.dspan, p.instance_offsets,
+            coef, d.before, d.after, rest, truncation=self.s["truncation"], epsilon=self.s["epsilon"],
             normalised=self.normalised, targets=p.targets, want_lead=bool(self.s["learn_lead"]),
-            weight=weight, clamp=self.clamp, power=self.power,
+            want_power=want_power, **self._dominance_options(d),
         )
 
     def ridge_term(self, coef: np.ndarray) -> float:
@@ -448,99 +505,163 @@ def _limits(spans: "_Spans") -> tuple[np.ndarray, np.ndarray]:
     return np.array([b[0] for b in spans.bounds]), np.array([b[1] for b in spans.bounds])
 
 
-#: The lead is searched in units of 0.1 s, a scale like that of log sigma.
+#: The lead and the centre offsets are searched in units of 0.1 s, a scale
+#: like that of log sigma.
 _LEAD_UNIT = 0.1
 #: Iterations over which the relative decrease must stay below the tolerance.
 _PATIENCE = 3
 
 
 class _Spans:
-    """The free dominance parameters as one vector: log sigma (and log
-    sigma_after when separate), optional log weights, optional lead."""
+    """The free dominance parameters of a fit as one vector, in this order:
+    log sigma (and log sigma_after when separate), log weights, centre
+    offsets (units of 0.1 s), shape exponents, the lead (units of 0.1 s).
+    What is not fitted comes from a base :class:`Dominance`."""
 
-    def __init__(self, K: int, C: int, s: Mapping[str, Any]) -> None:
+    def __init__(self, K: int, C: int, s: Mapping[str, Any], base: Dominance) -> None:
         self.K, self.C = K, C
+        self.base = base
         self.shape = (K, C) if s["per_channel_spans"] else (K,)
         self.size = int(np.prod(self.shape))
         self.separate = bool(s["separate_spans"])
         self.learn_lead = bool(s["learn_lead"])
+        self.learn_power = bool(s["learn_power"])
         learn_weights = bool(s["learn_weights"] or s["per_channel_weights"])
         self.weight_shape = ((K, C) if s["per_channel_weights"] else (K,)) if learn_weights else None
-        self.weight_size = int(np.prod(self.weight_shape)) if learn_weights else 0
+        self.offset_shape = {None: None, "class": (K,), "channel": (K, C)}[s["offsets"]]
+        self.weight_size = int(np.prod(self.weight_shape)) if self.weight_shape else 0
+        self.offset_size = int(np.prod(self.offset_shape)) if self.offset_shape else 0
         self.n_spans = self.size * (2 if self.separate else 1)
         low, high = (math.log(b) for b in s["sigma_bounds"])
-        weight_bounds = tuple(math.log(b) for b in s["weight_bounds"])
-        lead_bounds = tuple(b / _LEAD_UNIT for b in s["lead_bounds"])
         self.bounds = (
             [(low, high)] * self.n_spans
-            + [weight_bounds] * self.weight_size
-            + ([lead_bounds] if self.learn_lead else [])
+            + [tuple(math.log(b) for b in s["weight_bounds"])] * self.weight_size
+            + [tuple(b / _LEAD_UNIT for b in s["offset_bounds"])] * self.offset_size
+            + [tuple(s["power_bounds"])] * (K if self.learn_power else 0)
+            + ([tuple(b / _LEAD_UNIT for b in s["lead_bounds"])] if self.learn_lead else [])
         )
 
-    def unpack(self, x: np.ndarray, lead: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
-        """(before (K, C), after (K, C), lead, weight (K, C))."""
-        before = np.exp(x[: self.size]).reshape(self.shape)
-        after = np.exp(x[self.size : 2 * self.size]).reshape(self.shape) if self.separate else before
-        if self.learn_lead:
-            lead = float(x[-1]) * _LEAD_UNIT
-        return self._full(before), self._full(after), lead, self._full(self._weights(x))
+    def _parts(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        sizes = [("before", self.size), ("after", self.size if self.separate else 0), ("weight", self.weight_size),
+                 ("offset", self.offset_size), ("power", self.K if self.learn_power else 0),
+                 ("lead", 1 if self.learn_lead else 0)]  # fmt: skip
+        parts, at = {}, 0
+        for name, n in sizes:
+            parts[name] = x[at : at + n]
+            at += n
+        return parts
 
-    def _weights(self, x: np.ndarray) -> np.ndarray:
-        if self.weight_shape is None:
-            return np.ones(self.K)
-        return np.exp(x[self.n_spans : self.n_spans + self.weight_size]).reshape(self.weight_shape)
+    def _full(self, values: np.ndarray) -> np.ndarray:
+        if values.ndim == 1:
+            values = np.repeat(values[:, None], self.C, axis=1)
+        return np.ascontiguousarray(values, np.float64)
 
-    def _full(self, sigma: np.ndarray) -> np.ndarray:
-        if sigma.ndim == 1:
-            sigma = np.repeat(sigma[:, None], self.C, axis=1)
-        return np.ascontiguousarray(sigma, np.float64)
+    def unpack(self, x: np.ndarray) -> Dominance:
+        parts, base = self._parts(x), self.base
+        before = self._full(np.exp(parts["before"]).reshape(self.shape))
+        after = self._full(np.exp(parts["after"]).reshape(self.shape)) if self.separate else before
+        weight = self._full(np.exp(parts["weight"]).reshape(self.weight_shape)) if self.weight_shape else base.weight
+        offset = (self._full(parts["offset"].reshape(self.offset_shape) * _LEAD_UNIT) if self.offset_shape
+                  else base.offset)  # fmt: skip
+        power = np.array(parts["power"], np.float64) if self.learn_power else base.power
+        lead = float(parts["lead"][0]) * _LEAD_UNIT if self.learn_lead else base.lead
+        return Dominance(before, after, weight, offset, power, lead)
 
-    def pack_gradient(
-        self, grad_before: np.ndarray, grad_after: np.ndarray, grad_lead: float, grad_weight: np.ndarray
-    ) -> np.ndarray:
-        reduce = (lambda g: g.sum(axis=1)) if len(self.shape) == 1 else (lambda g: g)
+    def pack_gradient(self, r: Any) -> np.ndarray:
+        """The gradient by this vector of a :class:`~dam_live.kernels.training.DamLoss`."""
+        def reduce(g: np.ndarray, shape) -> np.ndarray:
+            return (g.sum(axis=1) if len(shape) == 1 else g).ravel()
+
         if self.separate:
-            parts = [reduce(grad_before).ravel(), reduce(grad_after).ravel()]
+            parts = [reduce(r.grad_before, self.shape), reduce(r.grad_after, self.shape)]
         else:
-            parts = [reduce(grad_before + grad_after).ravel()]
-        if self.weight_shape is not None:
-            parts.append((grad_weight.sum(axis=1) if len(self.weight_shape) == 1 else grad_weight).ravel())
+            parts = [reduce(r.grad_before + r.grad_after, self.shape)]
+        if self.weight_shape:
+            parts.append(reduce(r.grad_weight, self.weight_shape))
+        if self.offset_shape:
+            parts.append(reduce(r.grad_offset, self.offset_shape) * _LEAD_UNIT)
+        if self.learn_power:
+            parts.append(np.asarray(r.grad_power, np.float64))
         if self.learn_lead:
-            parts.append(np.array([grad_lead * _LEAD_UNIT]))
+            parts.append(np.array([r.grad_lead * _LEAD_UNIT]))
         return np.concatenate(parts)
 
-    def initial(self, sigma: float, lead: float) -> np.ndarray:
-        parts = [np.full(self.n_spans, math.log(sigma)), np.zeros(self.weight_size)]
+    def pack(self, d: Dominance) -> np.ndarray:
+        """This vector at the dominance *d* (class-shaped parts take the
+        geometric mean over channels of spans and weights, the mean of offsets)."""
+        def shaped(values: np.ndarray, shape, *, log: bool) -> np.ndarray:
+            v = np.log(values) if log else np.asarray(values, np.float64)
+            return (v.mean(axis=1) if len(shape) == 1 else v).ravel()
+
+        parts = [shaped(d.before, self.shape, log=True)]
+        if self.separate:
+            parts.append(shaped(d.after, self.shape, log=True))
+        if self.weight_shape:
+            parts.append(shaped(d.weight, self.weight_shape, log=True))
+        if self.offset_shape:
+            parts.append(shaped(d.offset, self.offset_shape, log=False) / _LEAD_UNIT)
+        if self.learn_power:
+            parts.append(np.asarray(d.power, np.float64))
         if self.learn_lead:
-            parts.append(np.array([lead / _LEAD_UNIT]))
-        return np.concatenate(parts)
+            parts.append(np.array([d.lead / _LEAD_UNIT]))
+        return np.clip(np.concatenate(parts), *_limits(self))
 
-    def expand(self, simple: "_Spans", x: np.ndarray) -> np.ndarray:
-        """This parameterisation's vector for the point *x* of a simpler one
-        (shared and/or symmetric spans): each span copied where it applies."""
-        before = x[: simple.size].reshape(simple.shape)
-        after = x[simple.size : 2 * simple.size].reshape(simple.shape) if simple.separate else before
-        if len(self.shape) == 2 and len(simple.shape) == 1:
-            before = np.repeat(before[:, None], self.C, axis=1)
-            after = np.repeat(after[:, None], self.C, axis=1)
-        parts = [before.ravel()] + ([after.ravel()] if self.separate else [])
-        if self.weight_shape is not None:
-            weight = np.log(simple._weights(x)).reshape(simple.weight_shape or (self.K,))
-            if len(self.weight_shape) == 2 and weight.ndim == 1:
-                weight = np.repeat(weight[:, None], self.C, axis=1)
-            parts.append(weight.ravel())
-        if self.learn_lead:
-            parts.append(x[-1:] if simple.learn_lead else np.array([0.0]))
-        return np.concatenate(parts)
+    def model_fields(self, x: np.ndarray, digits: int | None) -> dict[str, Any]:
+        """The model's dominance fields at *x* (sigma, sigma_after, weight, offset, power), rounded."""
+        parts = self._parts(x)
+        fields: dict[str, Any] = {
+            "sigma": round_significant(np.exp(parts["before"]).reshape(self.shape), digits),
+            "sigma_after": (round_significant(np.exp(parts["after"]).reshape(self.shape), digits)
+                            if self.separate else None),
+        }  # fmt: skip
+        if self.weight_shape:
+            fields["weight"] = round_significant(np.exp(parts["weight"]).reshape(self.weight_shape), digits)
+        if self.offset_shape:
+            fields["offset"] = round_significant(parts["offset"].reshape(self.offset_shape) * _LEAD_UNIT, digits)
+        if self.learn_power:
+            fields["power"] = round_significant(parts["power"], digits)
+        return fields
 
-    def sigma_fields(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        before = np.exp(x[: self.size]).reshape(self.shape)
-        after = np.exp(x[self.size : 2 * self.size]).reshape(self.shape) if self.separate else None
-        return before, after
 
-    def weight_field(self, x: np.ndarray) -> np.ndarray | None:
-        """The model's ``weight`` field (None when weights are not learnt)."""
-        return None if self.weight_shape is None else self._weights(x)
+def _base_dominance(K: int, C: int, s: Mapping[str, Any]) -> Dominance:
+    """The dominance of a fit's settings before any search: every span sigma_init,
+    weights 1, offsets 0, the settings' shape exponent and lead."""
+    p = s["power"] if s["power"] is not None else (1.0 if s["dominance"] == "exponential" else 2.0)
+    span = np.full((K, C), float(s["sigma_init"]))
+    return Dominance(span, span.copy(), np.ones((K, C)), np.zeros((K, C)), np.full(K, float(p)), float(s["lead"]))
+
+
+def dominance_from_cohen_massaro(cm: Any, classes: Sequence[str], channels: Sequence[str], s: Mapping[str, Any],
+                                 packed: Packed, table: np.ndarray) -> Dominance:
+    """The dominance of a fitted Cohen-Massaro model in DAM's terms.
+
+    Cohen-Massaro's ``alpha exp(-theta |tau|**c)`` is DAM's ``weight
+    exp(-(|tau| / s)**p / p)`` with p = c and s = (p theta)**(-1/p) seconds,
+    and the same centre offsets; DAM's span is s over the span duration,
+    which with ``duration_exponent`` 0 is the duration cap for every
+    instance (so the two are the same function), and else the class's mean
+    span duration in the data. Spans are clipped to ``sigma_bounds``.
+    """
+    if tuple(cm.classes) != tuple(classes) or tuple(cm.channels) != tuple(channels):
+        raise TrainingError(
+            "the Cohen-Massaro start was fitted on other classes or channels than this fit's: fit it on the "
+            "same utterances with the same channels (dam-live eval's baselines are)"
+        )
+    p = float(cm.power)
+    seconds_before = (p * np.asarray(cm.theta_back)) ** (-1.0 / p)
+    seconds_after = (p * np.asarray(cm.theta_fwd)) ** (-1.0 / p)
+    cls = table[packed.phoneme]
+    K = len(classes)
+    counts = np.bincount(cls, minlength=K)
+    unit = np.bincount(cls, weights=packed.dspan, minlength=K) / np.maximum(counts, 1)
+    unit = np.where(counts > 0, unit, float(s["duration_cap"]))[:, None]  # (K, 1) seconds per span unit
+    low, high = s["sigma_bounds"]
+    before = np.clip(seconds_before / unit, low, high)
+    after = np.clip(seconds_after / unit, low, high)
+    weight = np.clip(np.asarray(cm.alpha, np.float64), *s["weight_bounds"])
+    offset = np.clip(np.asarray(cm.offset, np.float64), *s["offset_bounds"])
+    return Dominance(np.ascontiguousarray(before), np.ascontiguousarray(after), np.ascontiguousarray(weight),
+                     np.ascontiguousarray(offset), np.full(K, p), float(s["lead"]))
 
 
 def _fit_alternating(problem, spans, x, lower, upper, s, progress):
@@ -554,14 +675,12 @@ def _fit_alternating(problem, spans, x, lower, upper, s, progress):
     bar = _progress(s["max_rounds"], enabled=progress)
     try:
         for rounds in range(1, s["max_rounds"] + 1):
-            before, after, lead, weight = spans.unpack(x, s["lead"])
-            coef, rest = problem.animeme_step(before, after, lead, weight)
+            coef, rest = problem.animeme_step(spans.unpack(x))
             penalty = problem.ridge_term(coef)
 
             def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
-                b, a, l, w = spans.unpack(z, s["lead"])
-                r = problem.loss(coef, rest, b, a, l, w)
-                return r.loss + penalty, spans.pack_gradient(r.grad_before, r.grad_after, r.grad_lead, r.grad_weight)
+                r = problem.loss(coef, rest, spans.unpack(z), want_power=spans.learn_power)
+                return r.loss + penalty, spans.pack_gradient(r)
 
             result = minimize(
                 objective, x, jac=True, method="L-BFGS-B", bounds=spans.bounds,
@@ -595,10 +714,10 @@ def _fit_projected(problem, spans, x, lower, upper, s, progress):
     from scipy.optimize import minimize
 
     def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
-        b, a, l, w = spans.unpack(z, s["lead"])
-        coef, rest = problem.animeme_step(b, a, l, w)
-        r = problem.loss(coef, rest, b, a, l, w)
-        return r.loss + problem.ridge_term(coef), spans.pack_gradient(r.grad_before, r.grad_after, r.grad_lead, r.grad_weight)
+        d = spans.unpack(z)
+        coef, rest = problem.animeme_step(d)
+        r = problem.loss(coef, rest, d, want_power=spans.learn_power)
+        return r.loss + problem.ridge_term(coef), spans.pack_gradient(r)
 
     history: list[float] = [objective(x)[0]]
     limit = s["max_rounds"] * s["dominance_iterations"]
@@ -633,6 +752,7 @@ def fit_dam(
     channels: str | Sequence[str] | None = "mouth",
     progress: bool = False,
     metadata: Mapping[str, Any] | None = None,
+    start: Any = None,
     **settings: Any,
 ) -> FitResult:
     """Fit a DAM model to recorded utterances.
@@ -648,6 +768,16 @@ def fit_dam(
         Show a tqdm progress bar of the rounds on stderr.
     metadata : mapping, optional
         Extra entries for the model's metadata (data source, split, licence).
+    start : CohenMassaro or DamModel, optional
+        Where the dominance search starts: a fitted Cohen-Massaro
+        (:func:`dam_live.train.baselines.fit_cohen_massaro`, on the same
+        utterances and channels; its dominances in DAM's terms, see
+        :func:`dominance_from_cohen_massaro`), or a DAM model with the same
+        classes and channels (its dominances). With the first, use the
+        normalised form, per-channel spans, weights and offsets, the
+        Cohen-Massaro power and ``duration_exponent`` 0: that family
+        contains Cohen-Massaro, and the search only goes down from it.
+        Default: every span ``sigma_init``.
     **settings
         Keyword settings, defaults in :data:`FIT_DEFAULTS`:
 
@@ -664,9 +794,22 @@ def fit_dam(
         learn_weights (False), per_channel_weights (False), weight_bounds
         ((0.01, 100)) : fit the dominance weights ("weighted Gaussian
         dominance"), per class, or per class and channel; normalised form only.
-        hold_ends (False) : clamp the animeme's normalised time to [-1/2, 1/2].
+        offsets (None), offset_bounds ((-0.15, 0.15) s) : fit dominance
+        centre offsets, per "class" or per "channel" (class and channel).
+        hold_ends (False) : clamp the animeme's normalised time to [-1/2, 1/2]
+        (True) or [-h, h] (a number h).
         dominance ("gaussian") : or "exponential" (Cohen-Massaro's shape; use
         a larger truncation, e.g. 8).
+        power (None), learn_power (False), power_bounds ((0.7, 3.0)) : the
+        shape exponent p of exp(-x**p / p) (None: from dominance), fitted
+        per class when learn_power.
+        taper (False) : every dominance reaches zero continuously at the
+        truncation (no jump where an instance stops counting).
+        duration_exponent (1.0) : spans follow the capped duration to this
+        power (0: fixed spans in seconds, as Cohen-Massaro's).
+        anticipation_limit (None) : seconds before its start that a phoneme
+        may first influence the face (the live lookahead the model is fitted
+        for: streaming at it equals the offline output).
         fix_rest (False) : the rest pose is the mean recorded pose of the
         silence frames instead of a fitted intercept.
         learn_lead (False), lead (0.0 s), lead_bounds ((-0.2, 0.2) s) : the
@@ -694,8 +837,8 @@ def fit_dam(
     if unknown:
         raise TrainingError(f"{unknown[0]}: unknown fit setting (known: {', '.join(FIT_DEFAULTS)})")
     s = {**FIT_DEFAULTS, **settings}
-    s["sigma_bounds"] = tuple(float(b) for b in s["sigma_bounds"])
-    s["lead_bounds"] = tuple(float(b) for b in s["lead_bounds"])
+    for key in ("sigma_bounds", "lead_bounds", "weight_bounds", "power_bounds", "offset_bounds"):
+        s[key] = tuple(float(b) for b in s[key])
     _check_settings(s)
     if not utterances:
         raise TrainingError("no utterances to train on")
@@ -703,47 +846,75 @@ def fit_dam(
         chosen = resolve_channels(channels, common_channels(utterances))
     except Exception as error:
         raise TrainingError(str(error)) from None
-    packed = pack_utterances(utterances, chosen, duration_cap=s["duration_cap"])
+    packed = pack_utterances(
+        utterances, chosen, duration_cap=s["duration_cap"], duration_exponent=float(s["duration_exponent"])
+    )
     classes, fallbacks, reasons = choose_classes(packed, min_frames=s["min_frames"])
     table = class_table(classes, fallbacks)
     problem = _Problem(packed, table[packed.phoneme], len(classes), s)
-    spans = _Spans(problem.K, problem.C, s)
+    base = _base_dominance(problem.K, problem.C, s)
+    started_from = None
+    if start is not None:
+        base, started_from = _start_dominance(start, classes, chosen, s, packed, table, base)
+    spans = _Spans(problem.K, problem.C, s, base)
 
     fit = _fit_projected if s["method"] == "projected" else _fit_alternating
-    x = spans.initial(s["sigma_init"], s["lead"])
+    x = spans.pack(base)
     history: list[float] = []
     rounds = 0
-    if s["per_channel_spans"] or s["per_channel_weights"]:
-        # Per-channel spans and weights have local minima: start them from the
-        # fitted ones shared by all channels (copied to every channel). Separate
-        # spans are not staged the same way: from the symmetric optimum they
-        # settle in a worse minimum than from sigma_init on GRID (MODEL_CARD.md).
-        simple_settings = {**s, "per_channel_spans": False, "per_channel_weights": False}
-        simple = _Spans(problem.K, problem.C, simple_settings)
-        z = simple.initial(s["sigma_init"], s["lead"])
-        z, history, rounds, _, _ = fit(problem, simple, z, *_limits(simple), simple_settings, progress)
-        x = np.clip(spans.expand(simple, z), *_limits(spans))
+    if start is None and (s["per_channel_spans"] or s["per_channel_weights"] or s["offsets"] == "channel"):
+        # Per-channel spans, weights and offsets have local minima: start them
+        # from the fitted ones shared by all channels (copied to every channel).
+        # Separate spans are not staged the same way: from the symmetric optimum
+        # they settle in a worse minimum than from sigma_init on GRID (MODEL_CARD.md).
+        simple_settings = {
+            **s, "per_channel_spans": False, "per_channel_weights": False,
+            "offsets": "class" if s["offsets"] else None,
+        }  # fmt: skip
+        simple = _Spans(problem.K, problem.C, simple_settings, base)
+        z, history, rounds, _, _ = fit(problem, simple, simple.pack(base), *_limits(simple), simple_settings, progress)
+        x = spans.pack(simple.unpack(z))
+    start_objective = None
+    if start is not None:
+        d0 = spans.unpack(x)
+        coef0, rest0 = problem.animeme_step(d0)
+        start_objective = problem.loss(coef0, rest0, d0).loss + problem.ridge_term(coef0)
     x, more, extra, converged, reason = fit(problem, spans, x, *_limits(spans), s, progress)
     history, rounds = history + more, rounds + extra
 
-    # Finish with an exact animeme step for the final spans, then round.
-    before, after, lead, weight = spans.unpack(x, s["lead"])
+    # Finish with an exact animeme step for the final dominances as saved (rounded), then round.
     digits = s["significant_digits"]
-    weight_field = spans.weight_field(x)
-    if weight_field is not None:
-        # Round the weights first: the animemes are solved for the weights as saved.
-        weight_field = round_significant(weight_field, digits)
-        weight = spans._full(weight_field)
-    coef, rest = problem.animeme_step(before, after, lead, weight)
-    sigma, sigma_after = spans.sigma_fields(x)
+    dominance_fields = spans.model_fields(x, digits)
+    d = spans.unpack(x)
+    rounded = Dominance(
+        spans._full(dominance_fields["sigma"]),
+        spans._full(dominance_fields["sigma"] if dominance_fields["sigma_after"] is None
+                    else dominance_fields["sigma_after"]),
+        spans._full(dominance_fields["weight"]) if "weight" in dominance_fields else d.weight,
+        spans._full(dominance_fields["offset"]) if "offset" in dominance_fields else d.offset,
+        np.asarray(dominance_fields.get("power", d.power), np.float64),
+        float(round_significant(np.array(d.lead), digits)),
+    )  # fmt: skip
+    if "weight" not in dominance_fields and start is not None and spans.weight_shape is None:
+        dominance_fields["weight"] = round_significant(base.weight, digits)  # the start's weights, held
+    if "offset" not in dominance_fields and np.any(base.offset != 0.0):
+        dominance_fields["offset"] = round_significant(base.offset, digits)
+    coef, rest = problem.animeme_step(rounded)
+    power_field = dominance_fields.pop("power", None)
+    if power_field is None and s["power"] is not None:
+        power_field = float(s["power"])
+    if power_field is None and start is not None and spans.learn_power is False:
+        power_field = float(base.power[0]) if np.all(base.power == base.power[0]) else base.power
     model_fields = dict(
-        weight=weight_field,
         coefficients=round_significant(coef, digits),
-        sigma=round_significant(sigma, digits),
-        sigma_after=None if sigma_after is None else round_significant(sigma_after, digits),
         rest_pose=round_significant(rest, digits),
-        lead=float(round_significant(np.array(lead), digits)),
+        lead=rounded.lead,
+        power=power_field,
+        **dominance_fields,
     )
+    if model_fields["power"] is not None:
+        model_fields["power"] = (float(model_fields["power"]) if np.ndim(model_fields["power"]) == 0
+                                 else np.asarray(model_fields["power"]))  # fmt: skip
     seconds = time.perf_counter() - started
 
     recorded = {k: (list(v) if isinstance(v, tuple) else v) for k, v in s.items()}
@@ -754,6 +925,7 @@ def fit_dam(
         "n_frames": packed.n_frames,
         "utterances": sorted(packed.uids),
         "settings": recorded,
+        "start": started_from,
         "rounds": rounds,
         "converged": converged,
         "stop_reason": reason,
@@ -762,6 +934,8 @@ def fit_dam(
         "class_frames": {p: int(n) for p, n in zip(PHONEMES, packed.phoneme_frames()) if n > 0},
         "fallback_reasons": {p: f"{reasons[p]}: uses {fallbacks[p]}" for p in fallbacks},
     }
+    if start_objective is not None:
+        info["start_objective"] = float(f"{start_objective:.7g}")
     meta = {"name": "dam_live trained model", "trained": True}
     if metadata:
         meta.update(metadata)
@@ -773,8 +947,11 @@ def fit_dam(
         truncation=float(s["truncation"]),
         duration_cap=float(s["duration_cap"]),
         epsilon=float(s["epsilon"]),
-        hold_ends=bool(s["hold_ends"]),
-        dominance=s["dominance"],
+        hold_ends=s["hold_ends"] if isinstance(s["hold_ends"], bool) else float(s["hold_ends"]),
+        dominance=s["dominance"] if model_fields["power"] is None else "gaussian",
+        taper=bool(s["taper"]),
+        duration_exponent=float(s["duration_exponent"]),
+        anticipation_limit=None if s["anticipation_limit"] is None else float(s["anticipation_limit"]),
         fallbacks=fallbacks,
         mean_durations=mean_durations(packed),
         metadata=meta,
@@ -782,14 +959,34 @@ def fit_dam(
     )
     # The training error of the model as saved (rounded), by the fit's kernel.
     span_before, span_after = model.span_arrays()
-    loss = problem.loss(
-        model.coefficients, model.rest_pose, span_before, span_after, model.lead, model.weight_array()
-    ).loss
+    saved = Dominance(span_before, span_after, model.weight_array(), model.offset_array(), model.power_array(),
+                      model.lead)
+    loss = problem.loss(model.coefficients, model.rest_pose, saved).loss
     train_rmse = math.sqrt(loss / packed.targets.size)
     info["train_rmse"] = round(train_rmse, 6)
     meta["training"] = {**dict(meta.get("training", {})), **info}
     model = model.replace(metadata=meta)
     return FitResult(model, history, rounds, converged, train_rmse, seconds, info)
+
+
+def _start_dominance(start: Any, classes, channels, s, packed, table, base: Dominance) -> tuple[Dominance, str]:
+    """The dominance a fit starts from (see :func:`fit_dam`'s *start*), and its name."""
+    if isinstance(start, DamModel):
+        if tuple(start.classes) != tuple(classes) or tuple(start.channels) != tuple(channels):
+            raise TrainingError("the start model has other classes or channels than this fit")
+        before, after = start.span_arrays()
+        d = Dominance(before, after, start.weight_array(), start.offset_array(), start.power_array(), start.lead)
+        return d._replace(lead=base.lead if not s["learn_lead"] else d.lead), "dam_model"
+    if getattr(start, "name", None) == "cohen_massaro":
+        d = dominance_from_cohen_massaro(start, classes, channels, s, packed, table)
+        if s["power"] is None and not s["learn_power"] and s["dominance"] == "gaussian":
+            raise TrainingError(
+                f"starting from Cohen-Massaro needs its shape: give power={float(start.power):g} (or learn_power)"
+            )
+        if s["power"] is not None:
+            d = d._replace(power=np.full(len(classes), float(s["power"])))
+        return d, "cohen_massaro"
+    raise TrainingError(f"start: expected a CohenMassaro or a DamModel, got {type(start).__name__}")
 
 
 class _NoBar:
