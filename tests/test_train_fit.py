@@ -298,3 +298,21 @@ def test_a_fit_for_a_lookahead_streams_exactly_its_offline_output(rng):
         frames.append(stream.frame(t))
     np.testing.assert_allclose(np.array(frames), synthesize(fitted, u.events, u.times), atol=1e-9)
     assert stream.stats["late"] == 0
+
+
+def test_validation_stops_the_search_where_held_out_error_is_lowest(rng):
+    true = _true_model(rng, form="normalised")
+    noisy = lambda us: [Utterance(u.uid, u.events, u.times, u.values + rng.normal(0, 0.05, u.values.shape), CHANNELS)  # noqa: E731
+                        for u in us]
+    train, held = noisy(_utterances(rng, true, n=4)), noisy(_utterances(rng, true, n=4))
+    result = _fit(train, true, per_channel_spans=True, per_channel_weights=True, ridge=1e-6, validation=held,
+                  validation_patience=3)
+    record = result.model.metadata["training"]["validation"]
+    assert record["n_utterances"] == 4 and record["rmse"][record["best_iteration"]] == min(record["rmse"])
+    # it stopped after 3 iterations without a better held-out score
+    assert len(record["rmse"]) - 1 - record["best_iteration"] == 3 and "validation" in result.info["stop_reason"]
+    # the model is the best-scoring iterate: its held-out error is that minimum
+    from dam_live.train.evaluate import predict_offline
+
+    error = np.concatenate([predict_offline(result.model, u, CHANNELS) - u.values for u in held])
+    assert float(np.sqrt(np.mean(error**2))) == pytest.approx(min(record["rmse"]), rel=1e-3)

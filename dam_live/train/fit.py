@@ -97,6 +97,8 @@ FIT_DEFAULTS: dict[str, Any] = {
     "duration_exponent": 1.0,
     "anticipation_limit": None,
     "fix_rest": False,
+    "refine": True,
+    "validation_patience": 10,
     "lead": 0.0,
     "lead_bounds": (-0.2, 0.2),
     "min_frames": 25,
@@ -365,8 +367,9 @@ def _check_settings(s: Mapping[str, Any]) -> None:
     low, high = s["offset_bounds"]
     if not (-0.5 <= low <= 0.0 <= high <= 0.5):
         raise bad("offset_bounds", "expected -0.5 <= low <= 0 <= high <= 0.5 seconds")
-    if not isinstance(s["taper"], bool):
-        raise bad("taper", "expected True or False")
+    for name in ("taper", "refine"):
+        if not isinstance(s[name], bool):
+            raise bad(name, "expected True or False")
     beta = s["duration_exponent"]
     if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not 0.0 <= beta <= 1.0:
         raise bad("duration_exponent", "expected a number in [0, 1]")
@@ -394,7 +397,7 @@ def _check_settings(s: Mapping[str, Any]) -> None:
     low, high = s["lead_bounds"]
     if not (-0.5 <= low <= s["lead"] <= high <= 0.5):
         raise bad("lead_bounds", f"expected -0.5 <= low <= lead ({s['lead']}) <= high <= 0.5")
-    for name in ("min_frames", "max_rounds", "dominance_iterations"):
+    for name in ("min_frames", "max_rounds", "dominance_iterations", "validation_patience"):
         if not (isinstance(s[name], int) and s[name] >= 1):
             raise bad(name, "expected an integer >= 1")
     digits = s["significant_digits"]
@@ -701,7 +704,7 @@ def _fit_alternating(problem, spans, x, lower, upper, s, progress):
     return x, history, rounds, converged, reason
 
 
-def _fit_projected(problem, spans, x, lower, upper, s, progress):
+def _fit_projected(problem, spans, x, lower, upper, s, progress, validation=None, record=None):
     """L-BFGS-B on the projected objective E*(sigma) = min_a E(a, sigma).
 
     Every evaluation solves the animeme step exactly, so by the envelope
@@ -710,24 +713,50 @@ def _fit_projected(problem, spans, x, lower, upper, s, progress):
     counts as one round; it stops when three rounds together lower E by
     less than three times ``tolerance`` (relative), or after
     ``max_rounds * dominance_iterations`` iterations.
+
+    With *validation* (a :class:`_Problem` of held-out utterances) the
+    model of every iteration is scored on it, the search stops when
+    ``validation_patience`` iterations in a row did not improve that score,
+    and the best-scoring iterate is returned (early stopping); *record*
+    (a dict) gets the scores and the best iteration.
     """
     from scipy.optimize import minimize
+
+    last: dict[str, Any] = {}
 
     def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
         d = spans.unpack(z)
         coef, rest = problem.animeme_step(d)
         r = problem.loss(coef, rest, d, want_power=spans.learn_power)
+        last.update(x=z.copy(), coef=coef, rest=rest, d=d)
         return r.loss + problem.ridge_term(coef), spans.pack_gradient(r)
 
     history: list[float] = [objective(x)[0]]
     limit = s["max_rounds"] * s["dominance_iterations"]
     bar = _progress(limit, enabled=progress)
+    best = record if record is not None else {}
+    best.update(score=math.inf, x=x, iteration=0, scores=[])
+
+    def score_validation(z: np.ndarray) -> None:
+        if not (last and np.array_equal(last["x"], z)):
+            objective(z)
+        score = validation.loss(last["coef"], last["rest"], last["d"]).loss
+        best["scores"].append(float(score))
+        if score < best["score"]:
+            best.update(score=float(score), x=z.copy(), iteration=len(history) - 1)
+
+    if validation is not None:
+        score_validation(x)
 
     def callback(intermediate_result) -> None:  # the name makes scipy pass the OptimizeResult
         energy = float(intermediate_result.fun)
         history.append(energy)
         bar.update(1)
         bar.set_postfix(rmse=f"{math.sqrt(energy / problem.p.targets.size):.4f}")
+        if validation is not None:
+            score_validation(np.asarray(intermediate_result.x))
+            if len(history) - 1 - best["iteration"] >= s["validation_patience"]:
+                raise StopIteration
         if len(history) > _PATIENCE:
             earlier = history[-1 - _PATIENCE]
             if earlier - energy <= _PATIENCE * s["tolerance"] * earlier:
@@ -743,6 +772,10 @@ def _fit_projected(problem, spans, x, lower, upper, s, progress):
         bar.close()
     converged = bool(result.success) or result.status == 99
     reason = "relative decrease below the tolerance" if result.status == 99 else str(result.message)
+    if validation is not None:
+        reason = (f"validation error lowest at iteration {best['iteration']} of {len(history) - 1} "
+                  f"({reason})")
+        return np.clip(best["x"], lower, upper), history, len(history) - 1, converged, reason
     return np.clip(result.x, lower, upper), history, len(history) - 1, converged, reason
 
 
@@ -753,6 +786,7 @@ def fit_dam(
     progress: bool = False,
     metadata: Mapping[str, Any] | None = None,
     start: Any = None,
+    validation: Sequence[Utterance] | None = None,
     **settings: Any,
 ) -> FitResult:
     """Fit a DAM model to recorded utterances.
@@ -778,6 +812,12 @@ def fit_dam(
         Cohen-Massaro power and ``duration_exponent`` 0: that family
         contains Cohen-Massaro, and the search only goes down from it.
         Default: every span ``sigma_init``.
+    validation : sequence of Utterance, optional
+        Held-out utterances (never the test set): the dominance search
+        keeps the iterate that scores best on them and stops after
+        ``validation_patience`` (10) iterations without improvement (early
+        stopping; the projected method only). Their scores are in the
+        model's metadata.
     **settings
         Keyword settings, defaults in :data:`FIT_DEFAULTS`:
 
@@ -812,6 +852,9 @@ def fit_dam(
         for: streaming at it equals the offline output).
         fix_rest (False) : the rest pose is the mean recorded pose of the
         silence frames instead of a fitted intercept.
+        refine (True) : search the dominances; False fits only the animemes
+        (exactly) for the start's dominances (with a Cohen-Massaro start:
+        polynomial animemes on Cohen-Massaro's dominances).
         learn_lead (False), lead (0.0 s), lead_bounds ((-0.2, 0.2) s) : the
         lead time (fitted when learn_lead, else held at lead).
         min_frames (25) : frames a phoneme needs to get its own class.
@@ -879,8 +922,31 @@ def fit_dam(
         d0 = spans.unpack(x)
         coef0, rest0 = problem.animeme_step(d0)
         start_objective = problem.loss(coef0, rest0, d0).loss + problem.ridge_term(coef0)
-    x, more, extra, converged, reason = fit(problem, spans, x, *_limits(spans), s, progress)
-    history, rounds = history + more, rounds + extra
+    held_out = None
+    if validation:
+        if s["method"] != "projected":
+            raise TrainingError("validation (early stopping) needs method='projected'")
+        held = pack_utterances(
+            validation, chosen, duration_cap=s["duration_cap"], duration_exponent=float(s["duration_exponent"])
+        )
+        held_out = _Problem(held, table[held.phoneme], len(classes), s)
+    validation_info = None
+    if s["refine"]:
+        if held_out is not None:
+            best: dict[str, Any] = {}
+            x, more, extra, converged, reason = _fit_projected(
+                problem, spans, x, *_limits(spans), s, progress, validation=held_out, record=best
+            )
+            validation_info = {
+                "n_utterances": len(held.uids),
+                "best_iteration": best["iteration"],
+                "rmse": [round(math.sqrt(v / held.targets.size), 6) for v in best["scores"]],
+            }
+        else:
+            x, more, extra, converged, reason = fit(problem, spans, x, *_limits(spans), s, progress)
+        history, rounds = history + more, rounds + extra
+    else:
+        converged, reason = True, "dominances held at the start (refine=False)"
 
     # Finish with an exact animeme step for the final dominances as saved (rounded), then round.
     digits = s["significant_digits"]
@@ -936,6 +1002,8 @@ def fit_dam(
     }
     if start_objective is not None:
         info["start_objective"] = float(f"{start_objective:.7g}")
+    if validation_info is not None:
+        info["validation"] = validation_info
     meta = {"name": "dam_live trained model", "trained": True}
     if metadata:
         meta.update(metadata)
