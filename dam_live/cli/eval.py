@@ -23,7 +23,8 @@ the model's own training data); DAM is the given model. Without --test,
 re-fitted on the training part with the model's settings (unless the model
 was trained on exactly that part, as 'dam-live train --holdout 0.2' does),
 and all are scored on the rest. Streaming DAM gets each phoneme --lookahead seconds before it
-starts, as a live source would. Fitting the baselines takes about half an
+starts, as a live source would (the dam_stream row, 0.1 s: the live default of
+serve and say); it is also scored at 0.1, 0.2 and 0.3 s (dam_stream_at). Fitting the baselines takes about half an
 hour on the full GRID set (Cohen-Massaro's 30 channel searches); --baselines
 FILE keeps them for the next run.
 

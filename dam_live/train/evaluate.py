@@ -57,6 +57,8 @@ __all__ = [
 #: in the ``dam_stream`` score: what a live aligner or TTS engine that emits
 #: phonemes 100 ms ahead of the audio would give.
 DEFAULT_LOOKAHEAD = 0.1
+#: The lookaheads the streaming DAM is also scored at (``dam_stream_at``).
+STREAM_LOOKAHEADS = (0.1, 0.2, 0.3)
 #: The seed paper's ratios (Figure 3: DAM 0.0524, Cohen-Massaro 0.0858, MMM 0.0793).
 PAPER_RATIOS = {"dam/cohen_massaro": 0.61, "dam/mmm": 0.66}
 #: Report order of the scored models.
@@ -204,6 +206,7 @@ def evaluate(
     test_fraction: float = DEFAULT_TEST_FRACTION,
     refit: bool | None = None,
     lookahead: float = DEFAULT_LOOKAHEAD,
+    stream_lookaheads: Sequence[float] = STREAM_LOOKAHEADS,
     progress: bool = False,
     log: Callable[[str], None] | None = None,
     baselines_file: Any = None,
@@ -226,7 +229,11 @@ def evaluate(
         None, re-fit unless the model's metadata lists exactly the split's
         training utterances as its training data; with *test*, score *model*.
     lookahead : float, default DEFAULT_LOOKAHEAD
-        Seconds ahead a phoneme reaches the streaming evaluator.
+        Seconds ahead a phoneme reaches the streaming evaluator (the
+        ``dam_stream`` row: the live lookahead of ``serve`` and ``say``).
+    stream_lookaheads : sequence of float, default (0.1, 0.2, 0.3)
+        The streaming DAM is also scored at each of these
+        (``dam_stream_at``: lookahead -> RMSE).
     progress : bool
         tqdm progress bars on stderr.
     log : callable, optional
@@ -310,6 +317,12 @@ def evaluate(
         report[name] = score_predictions([predictors[name](u) for u in test], targets, channels)
     for name in MODEL_ORDER:
         report[name]["ratio_to_dam"] = report["dam"]["rmse"] / report[name]["rmse"] if report[name]["rmse"] else None
+    report["dam_stream_at"] = {
+        f"{L:g}": score_predictions(
+            [predict_streaming(dam, u, channels, lookahead=float(L)) for u in test], targets, channels
+        )["rmse"]
+        for L in stream_lookaheads
+    }
     report["ratios"] = {
         "dam/cohen_massaro": report["dam"]["rmse"] / report["cohen_massaro"]["rmse"],
         "dam/mmm": report["dam"]["rmse"] / report["mmm"]["rmse"],
@@ -330,6 +343,8 @@ def evaluate(
         "per_channel_spans": dam.per_channel_sigma,
         "separate_spans": dam.sigma_after is not None,
         "lead": dam.lead,
+        "anticipation_limit": dam.anticipation_limit,
+        "anticipation": dam.anticipation(),
     }
     report["baselines"] = {
         "cohen_massaro": {"power": baselines["cohen_massaro"].power, **baselines["cohen_massaro"].info},
@@ -367,6 +382,9 @@ def format_report(report: Mapping[str, Any]) -> str:
         f"DAM / MMM           = {r['dam/mmm']:.2f}   (paper {PAPER_RATIOS['dam/mmm']:.2f})",
         f"streaming DAM (lookahead {report['lookahead']:g} s) / Cohen-Massaro = {r['dam_stream/cohen_massaro']:.2f}, "
         f"/ MMM = {r['dam_stream/mmm']:.2f}",
+        "streaming DAM RMSE by lookahead: " + ", ".join(
+            f"{L} s {v:.4f}" for L, v in report.get("dam_stream_at", {}).items()
+        ),
         "",
         "per channel: RMSE (correlation)",
     ]
