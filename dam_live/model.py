@@ -19,6 +19,7 @@ A model file is JSON, human-readable and versioned. Format version 1::
       "taper": absent | true,                             # dominances reach 0 at the truncation (optional)
       "duration_exponent": absent | beta,                 # how spans scale with duration (optional)
       "anticipation_limit": absent | L,                   # no influence before start - L, s (optional)
+      "min_duration": absent | d_min,                     # floor of the duration in u and spans, s (optional)
       "output_form": "sum" | "normalised",
       "truncation": 3.0,                                  # K_trunc, in spans
       "duration_cap": 0.3,                                # seconds
@@ -74,6 +75,11 @@ smoothstep to 1 at the start: a phoneme influences nothing before
 (the live lookahead) then gives exactly the offline output, continuously
 (a phoneme that becomes known does not pop in); a model fitted with the
 limit was fitted on what the streaming evaluator will see.
+
+With ``min_duration`` d_min the normalised time is ``u = (t - mu) /
+max(d, d_min)`` and spans follow ``max(d, d_min)``: a phoneme shorter than
+d_min (a 5 ms blip from an aligner) moves the mouth no faster than one of
+d_min would.
 
 With ``hold_ends`` the animeme is evaluated at u clamped to [-1/2, 1/2]
 (``true``) or to [-h, h] (a number h): it holds its end values outside its
@@ -166,6 +172,7 @@ class KernelArgs(NamedTuple):
     clamp: float  # the animeme's u is clamped to [-clamp, clamp] (inf: not clamped)
     lead: float  # seconds: an instance starts at mu + lead - dur / 2
     window: float  # anticipation limit, seconds (inf: none)
+    min_duration: float  # seconds: u = (t - mu) / max(dur, min_duration)
     rest: np.ndarray  # [shape=(C,)]
 
 
@@ -201,6 +208,7 @@ class DamModel:
     duration_exponent : float in [0, 1], how spans follow the capped duration (default 1)
     anticipation_limit : float or None, seconds before its start an instance may first
         influence a frame (a window; None: no limit)
+    min_duration : float, seconds, floor of the duration in u and the spans (default 0: none)
     output_form : {"sum", "normalised"}
     truncation : float, spans beyond which an instance is ignored
     duration_cap : float, seconds, cap on the duration used for spans
@@ -232,6 +240,7 @@ class DamModel:
     taper: bool = False
     duration_exponent: float = 1.0
     anticipation_limit: float | None = None
+    min_duration: float = 0.0
     fallbacks: Mapping[str, str] = field(default_factory=dict)
     mean_durations: Mapping[str, float] = field(default_factory=dict)
     metadata: Mapping[str, Any] = field(default_factory=dict)
@@ -289,8 +298,8 @@ class DamModel:
 
     def span_duration(self, duration: np.ndarray | float) -> np.ndarray | float:
         """The duration an instance's spans are multiples of (seconds):
-        ``cap * (min(d, cap) / cap) ** duration_exponent``."""
-        capped = np.minimum(duration, self.duration_cap)
+        ``cap * (min(max(d, d_min), cap) / cap) ** duration_exponent``."""
+        capped = np.minimum(np.maximum(duration, self.min_duration), self.duration_cap)
         if self.duration_exponent == 1.0:
             return capped
         return self.duration_cap * (capped / self.duration_cap) ** self.duration_exponent
@@ -331,6 +340,8 @@ class DamModel:
             d_star = np.minimum(d_star, cap)
             inside = reach * cap ** (1.0 - beta) * d_star**beta - d_star / 2
             best = np.maximum(np.maximum(inside, at_cap), 0.0)
+        if self.min_duration > 0.0:  # shorter phonemes keep the spans of d_min: worst as d -> 0
+            best = np.maximum(best, reach * float(self.span_duration(self.min_duration)))
         reach = float(self.lead + np.max(best - self.offset_array()))
         return reach if self.anticipation_limit is None else min(reach, float(self.anticipation_limit))
 
@@ -369,6 +380,7 @@ class DamModel:
             clamp=float(self.clamp),
             lead=float(self.lead),
             window=math.inf if self.anticipation_limit is None else float(self.anticipation_limit),
+            min_duration=float(self.min_duration),
             rest=np.array(self.rest_pose, dtype=np.float64),
         )
         object.__setattr__(self, "_kernel_args", args)  # frozen dataclass
@@ -414,6 +426,7 @@ class DamModel:
             **({"taper": True} if self.taper else {}),
             **({} if self.duration_exponent == 1.0 else {"duration_exponent": self.duration_exponent}),
             **({} if self.anticipation_limit is None else {"anticipation_limit": self.anticipation_limit}),
+            **({} if self.min_duration == 0.0 else {"min_duration": self.min_duration}),
             "output_form": self.output_form,
             "truncation": self.truncation,
             "duration_cap": self.duration_cap,
@@ -556,6 +569,10 @@ def _validate(model: DamModel) -> None:
         if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not (math.isfinite(limit) and limit > 0):
             raise ModelError(f"anticipation_limit: expected seconds > 0 (or absent), got {limit!r}")
         put("anticipation_limit", float(limit))
+    floor = model.min_duration
+    if isinstance(floor, bool) or not isinstance(floor, (int, float)) or not (math.isfinite(floor) and floor >= 0):
+        raise ModelError(f"min_duration: expected seconds >= 0, got {floor!r}")
+    put("min_duration", float(floor))
     if model.weight is not None:
         weight = _array("weight", model.weight, positive=True)
         if weight.shape not in ((K,), (K, C)):
@@ -573,6 +590,8 @@ def _validate(model: DamModel) -> None:
         raise ModelError(f"output_form: expected one of {OUTPUT_FORMS}, got {model.output_form!r}")
     put("truncation", _number("truncation", model.truncation))
     put("duration_cap", _number("duration_cap", model.duration_cap))
+    if model.min_duration > model.duration_cap:
+        raise ModelError(f"min_duration: {model.min_duration!r} s is longer than the duration cap ({model.duration_cap!r} s)")
     put("epsilon", _number("epsilon", model.epsilon))
     if isinstance(model.lead, bool) or not isinstance(model.lead, (int, float)) or not math.isfinite(model.lead):
         raise ModelError(f"lead: expected a finite number of seconds, got {model.lead!r}")

@@ -67,7 +67,7 @@ def evaluate_reference(
         opens = instances.mu + model.lead - 0.5 * instances.dur - limit  # window opens L before the start
         x = np.clip((t - opens[None, :, None]) / limit, 0.0, 1.0)
         dominance = dominance * (x * x * (3.0 - 2.0 * x))
-    u = np.clip(dt / instances.dur[None, :, None], -model.clamp, model.clamp)
+    u = np.clip(dt / np.maximum(instances.dur, model.min_duration)[None, :, None], -model.clamp, model.clamp)
     coefficients = model.coefficients[cls]  # (N, M+1, C)
     powers = u[..., None] ** np.arange(model.order + 1)  # (T, N, 1, M+1)
     animeme = np.einsum("tnxm,nmc->tnc", powers, coefficients)

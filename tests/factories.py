@@ -33,6 +33,7 @@ def random_model(
     taper: bool = False,
     duration_exponent: float = 1.0,
     anticipation_limit: float | None = None,
+    min_duration: float = 0.0,
 ) -> DamModel:
     """A random valid model; *weighted* adds dominance weights of the spans' shape.
 
@@ -81,6 +82,8 @@ def random_model(
         model = model.replace(duration_exponent=duration_exponent)
     if anticipation_limit is not None:
         model = model.replace(anticipation_limit=anticipation_limit)
+    if min_duration:
+        model = model.replace(min_duration=min_duration)
     return model
 
 

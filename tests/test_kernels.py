@@ -35,6 +35,7 @@ CASES = [
          duration_exponent=0.5, hold_ends=0.8),
     dict(output_form="normalised", asymmetric=True, offsets=True, taper=True, anticipation_limit=0.1, lead=0.02),
     dict(output_form="sum", per_channel=True, power="class", anticipation_limit=0.05),
+    dict(output_form="normalised", offsets=True, taper=True, anticipation_limit=0.1, min_duration=0.06),
 ]
 
 
@@ -64,7 +65,7 @@ def test_block_kernel_fades_like_reference(rng):
     )
 
 
-@pytest.mark.parametrize("case", CASES[:4] + CASES[-12:])
+@pytest.mark.parametrize("case", CASES[:4] + CASES[-13:])
 def test_many_streams_kernel_equals_reference(rng, case):
     model = random_model(rng, n_channels=7, **case)
     n_streams, capacity = 9, 48

@@ -40,7 +40,8 @@ def test_dominance_weights_round_trip_and_default_to_ones(tmp_path, rng):
 
 def test_general_dominance_fields_round_trip_and_stay_absent_when_unused(tmp_path, rng):
     model = random_model(rng, output_form="normalised", per_channel=True, asymmetric=True, weighted=True,
-                         offsets=True, power="class", taper=True, duration_exponent=0.5, hold_ends=1.5)
+                         offsets=True, power="class", taper=True, duration_exponent=0.5, hold_ends=1.5,
+                         anticipation_limit=0.1, min_duration=0.04)
     path = tmp_path / "general.json"
     model.save(path)
     loaded = load_model(path)
@@ -49,7 +50,8 @@ def test_general_dominance_fields_round_trip_and_stay_absent_when_unused(tmp_pat
         assert np.array_equal(getattr(loaded, name), getattr(model, name))
     assert (loaded.taper, loaded.duration_exponent, loaded.hold_ends, loaded.clamp) == (True, 0.5, 1.5, 1.5)
     plain = random_model(rng)
-    absent = {"offset", "power", "taper", "duration_exponent", "hold_ends", "dominance"}
+    absent = {"offset", "power", "taper", "duration_exponent", "hold_ends", "dominance", "anticipation_limit",
+              "min_duration"}
     assert not absent & set(plain.to_dict())  # files without them stay readable by older versions
     assert np.array_equal(plain.power_array(), np.full(plain.n_classes, 2.0)) and plain.clamp == np.inf
     assert np.array_equal(random_model(rng, dominance="exponential").power_array(), np.ones(plain.n_classes))
@@ -63,7 +65,8 @@ def test_span_duration_and_anticipation(rng):
     fixed = model.replace(duration_exponent=0.0)
     np.testing.assert_array_equal(fixed.span_duration(durations), np.full(4, model.duration_cap))
     # the anticipation is the largest lead of an instance's influence over its start, at any duration
-    for m in (model, fixed, model.replace(duration_exponent=0.5, offset=rng.uniform(-0.05, 0.05, model.n_classes))):
+    for m in (model, fixed, model.replace(duration_exponent=0.5, offset=rng.uniform(-0.05, 0.05, model.n_classes)),
+              model.replace(min_duration=0.05)):
         before, _ = m.span_arrays()
         d = np.concatenate([np.geomspace(1e-4, 5.0, 4000), [m.duration_cap]])
         earliest = d / 2 - m.lead + m.offset_array()[..., None] - m.truncation * before[..., None] * m.span_duration(d)
@@ -117,6 +120,8 @@ def _bad(tmp_path, mutate):
         (lambda d: d.update(taper="yes"), "taper"),
         (lambda d: d.update(duration_exponent=1.5), "duration_exponent"),
         (lambda d: d.update(hold_ends=-1.0), "hold_ends"),
+        (lambda d: d.update(anticipation_limit=0.0), "anticipation_limit"),
+        (lambda d: d.update(min_duration=5.0), "min_duration"),
         (lambda d: d.update(colour="red"), "colour"),
         (lambda d: d["coefficients"][0][0].__setitem__(0, None), "coefficients"),
     ],

@@ -55,7 +55,8 @@ passed whole to the wrappers, unpacked in this order to the kernels):
   outside the phoneme); ``lead`` (seconds: an instance starts at
   ``mu + lead - dur / 2``) and ``window``, the anticipation limit (seconds;
   inf: none): an instance counts from ``window`` seconds before its start,
-  faded in with a smoothstep;
+  faded in with a smoothstep; ``min_duration`` (seconds): the animeme's
+  normalised time is ``(t - mu) / max(dur, min_duration)``;
 - ``rest`` float64 (C,);
 
 and last the output ``out`` float64 (T, C) or (S, C).

@@ -58,13 +58,13 @@ def _dominance(dt, span, power):
 
 @njit(cache=True, inline="always")
 def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, offset, power, cut, scale,
-                truncation, shared_span, clamp, lead, window, acc, numerator, denominator):
+                truncation, shared_span, clamp, lead, window, min_duration, acc, numerator, denominator):
     """Add one instance's dominance-weighted animeme at time t.
 
     The dominance of channel c is ``weight * (shape - cut) * scale`` at
     ``tau = t - mu - offset`` (cut = 0 and scale = 1 without a taper),
     times the anticipation window (0 before ``start - window``); the
-    animeme is at ``u = (t - mu) / dur`` clamped to [-clamp, clamp].
+    animeme is at ``u = (t - mu) / max(dur, min_duration)`` clamped to [-clamp, clamp].
     """
     win = _window_weight(t, mu, dur, lead, window)
     if win == 0.0:
@@ -79,7 +79,7 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
         span = (span_before[k, 0] if tau <= 0.0 else span_after[k, 0]) * dspan
         if abs(tau) > truncation * span:
             return
-    u = dt / dur
+    u = dt / max(dur, min_duration)
     u = min(max(u, -clamp), clamp)
     # Horner, vectorised over channels: acc = A_k(u).
     for c in range(n_channels):

@@ -132,7 +132,7 @@ def _cholesky_solve(a, b):
 @njit(cache=True)
 def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before,
                     span_after, weight, offset, power, cut, scale, order, truncation, epsilon, normalised,
-                    clamp, lead, window, targets, gram, rhs, support, shift):
+                    clamp, lead, window, min_duration, targets, gram, rhs, support, shift):
     n_coef = order + 1
     n_channels = targets.shape[1]
     n_groups = gram.shape[0]
@@ -167,7 +167,7 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                         if abs(tau) <= truncation * span:
                             d = weight[k, g] * ((_dominance(tau, span, power[k]) - cut[k]) * scale[k] * win)
                             dom[na] = d
-                            uu[na] = min(max(dt / dur[j], -clamp), clamp)
+                            uu[na] = min(max(dt / max(dur[j], min_duration), -clamp), clamp)
                             kk[na] = k
                             total += d
                             na += 1
@@ -199,7 +199,7 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
 @njit(cache=True, parallel=True)
 def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
               weight, offset, power, cut, scale, order, truncation, epsilon, normalised, clamp, lead, window,
-              targets, gram, rhs, n_chunks):
+              min_duration, targets, gram, rhs, n_chunks):
     """Add the DAM animeme-step normal equations to gram and rhs.
 
     Column 0 of the design is the rest pose (an intercept of ones); column
@@ -216,8 +216,8 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
     for c in prange(n_chunks):
         _dam_gram_chunk(bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan,
                         instance_offsets, span_before, span_after, weight, offset, power, cut, scale, order,
-                        truncation, epsilon, normalised, clamp, lead, window, targets, grams[c], rhss[c], support,
-                        shift)
+                        truncation, epsilon, normalised, clamp, lead, window, min_duration, targets, grams[c],
+                        rhss[c], support, shift)
     for c in range(n_chunks):
         gram += grams[c]
         rhs += rhss[c]
@@ -226,7 +226,8 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
 @njit(cache=True)
 def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
                     span_before, span_after, weight, offset, power, cut, scale, dcut, rest, truncation,
-                    epsilon, normalised, clamp, lead, window, want_lead, want_power, targets, pred, grad_before,
+                    epsilon, normalised, clamp, lead, window, min_duration, want_lead, want_power, targets, pred,
+                    grad_before,
                     grad_after, grad_weight, grad_offset, grad_power, support, shift):
     n_coef = coef.shape[1]
     n_channels = coef.shape[2]
@@ -281,7 +282,8 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                     before_side[na, c] = before
                     any_inside = any_inside or e > 0.0
                 if any_inside:
-                    u = dt / dur[j]
+                    unit = max(dur[j], min_duration)
+                    u = dt / unit
                     held = u < -clamp or u > clamp
                     if held:
                         u = -clamp if u < 0.0 else clamp
@@ -293,7 +295,7 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                                 a_slope = a_slope * u + a_val
                                 a_val = a_val * u + coef[k, m, c]
                             amp[na, c] = a_val
-                            slope[na, c] = 0.0 if held else a_slope / dur[j]
+                            slope[na, c] = 0.0 if held else a_slope / unit
                     else:
                         for c in range(n_channels):
                             amp[na, c] = coef[k, n_coef - 1, c]
@@ -342,8 +344,8 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
 @njit(cache=True, parallel=True)
 def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
               span_after, weight, offset, power, cut, scale, dcut, rest, truncation, epsilon, normalised, clamp,
-              lead, window, want_lead, want_power, targets, pred, grad_before, grad_after, grad_weight,
-              grad_offset, grad_power, grad_lead, n_chunks):
+              lead, window, min_duration, want_lead, want_power, targets, pred, grad_before, grad_after,
+              grad_weight, grad_offset, grad_power, grad_lead, n_chunks):
     """Squared error of DAM against targets, its prediction and gradients.
 
     Returns sum (w - y)**2 and writes pred (T, C); adds dE/dlog(sigma) to
@@ -368,7 +370,8 @@ def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
         losses[c], leads[c] = _dam_loss_chunk(
             bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan, instance_offsets,
             coef, span_before, span_after, weight, offset, power, cut, scale, dcut, rest, truncation, epsilon,
-            normalised, clamp, lead, window, want_lead, want_power, targets, pred, befores[c], afters[c],
+            normalised, clamp, lead, window, min_duration, want_lead, want_power, targets, pred, befores[c],
+            afters[c],
             weights[c], offsets[c], powers[c], support, shift)
     loss = 0.0
     for c in range(n_chunks):

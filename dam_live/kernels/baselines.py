@@ -3,19 +3,31 @@
 As :mod:`.training` does for DAM: each function checks and converts its
 inputs, allocates the outputs and runs the private kernel of
 :mod:`._baselines`, serially on small inputs and in a fixed number of
-parallel chunks on large ones. Bad inputs and singular systems raise
-:class:`~dam_live.errors.TrainingError`.
+parallel chunks (or channels) on large ones. :func:`train_cm_channel`
+computes one channel without holding the GIL, for a caller's threads. Bad
+inputs and singular systems raise :class:`~dam_live.errors.TrainingError`.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..errors import TrainingError
-from ._baselines import _cm_channel, _cm_loss, _cm_loss_chunk, _cm_projected, _mmm_loss, _mmm_loss_chunk
+from ._baselines import (
+    CM_SKIP,
+    _cm_channel,
+    _cm_column,
+    _cm_loss,
+    _cm_loss_chunk,
+    _cm_projected,
+    _mmm_loss,
+    _mmm_loss_chunk,
+)
 from .training import _check_packed, _f64, _i32, _i64, _n_chunks, _serial
 
-__all__ = ["train_cm_loss", "train_cm_projected", "train_mmm_loss"]
+__all__ = ["CM_SKIP", "train_cm_channel", "train_cm_loss", "train_cm_projected", "train_mmm_loss"]
 
 
 def train_cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
@@ -41,12 +53,21 @@ def train_cm_loss(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_
     return (loss, pred, *grads)
 
 
+def _skip_log(skip):
+    skip = float(skip)
+    if not 0.0 <= skip < 1.0:
+        raise TrainingError(f"skip must be in [0, 1) (0: no skipping), got {skip!r}")
+    return math.inf if skip == 0.0 else -math.log(skip)
+
+
 def train_cm_projected(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd,
-                       offset, *, power, ridge, targets, channel=None):
+                       offset, *, power, ridge, targets, channel=None, skip=CM_SKIP):
     """The Cohen-Massaro projected objective (see :func:`._baselines._cm_projected`).
 
     With *channel* = c only that channel is computed: the loss is channel
     c's and only column c of the outputs is filled (channels are independent).
+    *skip* (default :data:`CM_SKIP`, 1e-12; 0: none) leaves a segment out at
+    the frames where its dominance is below that fraction of the frame's largest.
 
     Returns (loss, pred (T, C), target (K, C), grad_log_alpha,
     grad_log_theta_back, grad_log_theta_fwd, grad_offset), gradients (K, C).
@@ -61,7 +82,8 @@ def train_cm_projected(times, frame_offsets, cls, mu, instance_offsets, alpha, t
     target = np.empty_like(alpha)
     grads = [np.zeros_like(alpha) for _ in range(4)]
     args = (times, frame_offsets, _i32(cls), mu, instance_offsets, alpha, _f64(theta_back, 2),
-            _f64(theta_fwd, 2), _f64(offset, 2), float(power), float(ridge), targets, pred, target, *grads)
+            _f64(theta_fwd, 2), _f64(offset, 2), float(power), float(ridge), _skip_log(skip), targets, pred,
+            target, *grads)
     if channel is not None and not 0 <= channel < alpha.shape[1]:
         raise TrainingError(f"channel {channel!r} out of range")
     try:  # the targets' Cholesky solve raises ValueError inside the kernel
@@ -74,6 +96,41 @@ def train_cm_projected(times, frame_offsets, cls, mu, instance_offsets, alpha, t
     except ValueError as error:
         raise TrainingError(f"Cohen-Massaro targets: {error} (use a ridge > 0)") from None
     return (loss, pred, target, *grads)
+
+
+def train_cm_channel(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
+                     *, power, ridge, targets, skip=CM_SKIP):
+    """One channel's Cohen-Massaro projected objective (see :func:`._baselines._cm_column`).
+
+    The same numbers as :func:`train_cm_projected` for that channel, from
+    that channel's parameters alone: alpha, theta_back, theta_fwd (1/s),
+    offset (s) [shape=(K,)] and targets [shape=(T,)]. The kernel releases
+    the GIL: calls for different channels may run in threads at once.
+
+    Returns (loss, pred (T,), target (K,), grad_log_alpha,
+    grad_log_theta_back, grad_log_theta_fwd, grad_offset), gradients (K,).
+    Raises TrainingError on mismatched shapes or a singular targets' system.
+    """
+    times, targets, alpha = _f64(times, 1), _f64(targets, 1), _f64(alpha, 1)
+    frame_offsets, instance_offsets = _i64(frame_offsets), _i64(instance_offsets)
+    mu, cls = _f64(mu, 1), _i32(cls)
+    theta_back, theta_fwd, offset = _f64(theta_back, 1), _f64(theta_fwd, 1), _f64(offset, 1)
+    _check_packed(times, frame_offsets, instance_offsets, mu.shape[0])
+    if targets.shape != times.shape:
+        raise TrainingError(f"targets {targets.shape} must hold one value per frame {times.shape}: pass one channel's column")
+    if not alpha.shape == theta_back.shape == theta_fwd.shape == offset.shape:
+        raise TrainingError("alpha, theta_back, theta_fwd and offset must all be (K,): one channel's column of each")
+    if cls.shape != mu.shape or (cls.size and not 0 <= cls.min() <= cls.max() < alpha.shape[0]):
+        raise TrainingError(f"cls must give each of the {mu.shape[0]} segments a class in 0 .. {alpha.shape[0] - 1}")
+    pred = np.empty_like(targets)
+    target = np.empty_like(alpha)
+    grad = np.empty((4, alpha.shape[0]))
+    try:
+        loss = _cm_column(times, frame_offsets, cls, mu, instance_offsets, alpha, theta_back, theta_fwd, offset,
+                          float(power), float(ridge), _skip_log(skip), targets, pred, target, grad)
+    except ValueError as error:
+        raise TrainingError(f"Cohen-Massaro targets: {error} (use a ridge > 0)") from None
+    return (loss, pred, target, *grad)
 
 
 def train_mmm_loss(frame_offsets, labels, weights, means, precision, *, smoothing, order, targets,

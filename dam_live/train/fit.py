@@ -96,6 +96,7 @@ FIT_DEFAULTS: dict[str, Any] = {
     "taper": False,
     "duration_exponent": 1.0,
     "anticipation_limit": None,
+    "min_duration": 0.0,
     "fix_rest": False,
     "refine": True,
     "validation_patience": 10,
@@ -185,11 +186,12 @@ def common_channels(utterances: Sequence[Utterance]) -> tuple[str, ...]:
     return tuple(c for c in utterances[0].channels if c in shared)
 
 
-def _identity_model(duration_cap: float, duration_exponent: float = 1.0) -> DamModel:
+def _identity_model(duration_cap: float, duration_exponent: float = 1.0, min_duration: float = 0.0) -> DamModel:
     # One class per canonical phoneme: class index == phoneme index.
     return DamModel(
         channels=("x",), classes=PHONEMES, order=0, coefficients=np.zeros((len(PHONEMES), 1, 1)),
         sigma=np.ones(len(PHONEMES)), duration_cap=duration_cap, duration_exponent=duration_exponent,
+        min_duration=min_duration,
     )
 
 
@@ -199,13 +201,15 @@ def pack_utterances(
     *,
     duration_cap: float = 0.3,
     duration_exponent: float = 1.0,
+    min_duration: float = 0.0,
 ) -> Packed:
     """Pack utterances for the training kernels, with the evaluator's event policy.
 
     Segments come from :func:`dam_live.timeline.resolve_segments` (gaps
     filled with silence, overlaps clipped), so training sees the instances
-    synthesis will use; span durations follow *duration_cap* and
-    *duration_exponent* (:meth:`dam_live.model.DamModel.span_duration`).
+    synthesis will use; span durations follow *duration_cap*,
+    *duration_exponent* and *min_duration*
+    (:meth:`dam_live.model.DamModel.span_duration`).
 
     Raises
     ------
@@ -213,7 +217,7 @@ def pack_utterances(
         An utterance lacks a channel, has no events, non-finite values, or
         its times are not increasing.
     """
-    identity = _identity_model(duration_cap, duration_exponent)
+    identity = _identity_model(duration_cap, duration_exponent, min_duration)
     times, targets, frame_counts = [], [], [0]
     phoneme, centre, dur, dspan, counts = [], [], [], [], [0]
     frame_phoneme, frame_duration = [], []
@@ -337,7 +341,7 @@ def fit_settings(model: DamModel) -> dict[str, Any]:
             order=model.order, output_form=model.output_form, truncation=model.truncation,
             duration_cap=model.duration_cap, epsilon=model.epsilon, hold_ends=model.hold_ends,
             dominance=model.dominance, taper=model.taper, duration_exponent=model.duration_exponent,
-            anticipation_limit=model.anticipation_limit,
+            anticipation_limit=model.anticipation_limit, min_duration=model.min_duration,
         )
     for key in ("sigma_bounds", "lead_bounds", "weight_bounds", "power_bounds", "offset_bounds"):
         settings[key] = tuple(settings[key])
@@ -376,6 +380,9 @@ def _check_settings(s: Mapping[str, Any]) -> None:
     hold = s["hold_ends"]
     if not isinstance(hold, bool) and not (isinstance(hold, (int, float)) and math.isfinite(hold) and hold > 0):
         raise bad("hold_ends", "expected True, False or a clamp h > 0")
+    floor = s["min_duration"]
+    if isinstance(floor, bool) or not isinstance(floor, (int, float)) or not 0.0 <= floor <= s["duration_cap"]:
+        raise bad("min_duration", "expected seconds in [0, duration_cap]")
     limit = s["anticipation_limit"]
     if limit is not None and not (isinstance(limit, (int, float)) and not isinstance(limit, bool)
                                   and math.isfinite(limit) and limit > 0):
@@ -452,7 +459,7 @@ class _Problem:
     def _dominance_options(self, d: Dominance) -> dict[str, Any]:
         return dict(
             weight=d.weight, offset=d.offset, power=d.power, taper=bool(self.s["taper"]), clamp=self.clamp,
-            window=self.window, lead=float(d.lead),
+            window=self.window, lead=float(d.lead), min_duration=float(self.s["min_duration"]),
         )
 
     def animeme_step(self, d: Dominance) -> tuple[np.ndarray, np.ndarray]:
@@ -847,6 +854,9 @@ def fit_dam(
         truncation (no jump where an instance stops counting).
         duration_exponent (1.0) : spans follow the capped duration to this
         power (0: fixed spans in seconds, as Cohen-Massaro's).
+        min_duration (0.0 s) : floor of the duration in the animeme's
+        normalised time and the spans (very short phonemes move the mouth no
+        faster than this long ones).
         anticipation_limit (None) : seconds before its start that a phoneme
         may first influence the face (the live lookahead the model is fitted
         for: streaming at it equals the offline output).
@@ -890,7 +900,8 @@ def fit_dam(
     except Exception as error:
         raise TrainingError(str(error)) from None
     packed = pack_utterances(
-        utterances, chosen, duration_cap=s["duration_cap"], duration_exponent=float(s["duration_exponent"])
+        utterances, chosen, duration_cap=s["duration_cap"], duration_exponent=float(s["duration_exponent"]),
+        min_duration=float(s["min_duration"]),
     )
     classes, fallbacks, reasons = choose_classes(packed, min_frames=s["min_frames"])
     table = class_table(classes, fallbacks)
@@ -927,7 +938,8 @@ def fit_dam(
         if s["method"] != "projected":
             raise TrainingError("validation (early stopping) needs method='projected'")
         held = pack_utterances(
-            validation, chosen, duration_cap=s["duration_cap"], duration_exponent=float(s["duration_exponent"])
+            validation, chosen, duration_cap=s["duration_cap"], duration_exponent=float(s["duration_exponent"]),
+            min_duration=float(s["min_duration"]),
         )
         held_out = _Problem(held, table[held.phoneme], len(classes), s)
     validation_info = None
@@ -1020,6 +1032,7 @@ def fit_dam(
         taper=bool(s["taper"]),
         duration_exponent=float(s["duration_exponent"]),
         anticipation_limit=None if s["anticipation_limit"] is None else float(s["anticipation_limit"]),
+        min_duration=float(s["min_duration"]),
         fallbacks=fallbacks,
         mean_durations=mean_durations(packed),
         metadata=meta,
