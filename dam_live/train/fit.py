@@ -1010,6 +1010,8 @@ def fit_dam(
         "objective_history": [float(f"{e:.7g}") for e in history],
         "fit_seconds": round(seconds, 2),
         "class_frames": {p: int(n) for p, n in zip(PHONEMES, packed.phoneme_frames()) if n > 0},
+        # The recorded face in silence (mean of the frames labelled sil), for the edges' checks.
+        "silence_pose": _silence_pose(packed),
         "fallback_reasons": {p: f"{reasons[p]}: uses {fallbacks[p]}" for p in fallbacks},
     }
     if start_objective is not None:
@@ -1048,6 +1050,13 @@ def fit_dam(
     meta["training"] = {**dict(meta.get("training", {})), **info}
     model = model.replace(metadata=meta)
     return FitResult(model, history, rounds, converged, train_rmse, seconds, info)
+
+
+def _silence_pose(packed: Packed) -> list[float] | None:
+    silent = packed.frame_phoneme == _PHONEME_INDEX["sil"]
+    if not np.any(silent):
+        return None
+    return [round(float(v), 6) for v in packed.targets[silent].mean(axis=0)]
 
 
 def _start_dominance(start: Any, classes, channels, s, packed, table, base: Dominance) -> tuple[Dominance, str]:
