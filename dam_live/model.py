@@ -20,6 +20,7 @@ A model file is JSON, human-readable and versioned. Format version 1::
       "duration_exponent": absent | beta,                 # how spans scale with duration (optional)
       "anticipation_limit": absent | L,                   # no influence before start - L, s (optional)
       "min_duration": absent | d_min,                     # floor of the duration in u and spans, s (optional)
+      "plateau": absent | P,                              # long phonemes hold their dominance's peak, s (optional)
       "output_form": "sum" | "normalised",
       "truncation": 3.0,                                  # K_trunc, in spans
       "duration_cap": 0.3,                                # seconds
@@ -80,6 +81,13 @@ With ``min_duration`` d_min the normalised time is ``u = (t - mu) /
 max(d, d_min)`` and spans follow ``max(d, d_min)``: a phoneme shorter than
 d_min (a 5 ms blip from an aligner) moves the mouth no faster than one of
 d_min would.
+
+With ``plateau`` P a phoneme longer than the duration cap holds its
+dominance's peak over its extra length, up to P seconds of it (tau is
+measured from the edges of a middle stretch of ``min(d - cap, P)``
+seconds): a long vowel or a long silence holds the mouth through its middle
+instead of leaving a stretch where only the tails of far dominances
+compete.
 
 With ``hold_ends`` the animeme is evaluated at u clamped to [-1/2, 1/2]
 (``true``) or to [-h, h] (a number h): it holds its end values outside its
@@ -173,6 +181,8 @@ class KernelArgs(NamedTuple):
     lead: float  # seconds: an instance starts at mu + lead - dur / 2
     window: float  # anticipation limit, seconds (inf: none)
     min_duration: float  # seconds: u = (t - mu) / max(dur, min_duration)
+    duration_cap: float  # seconds
+    plateau: float  # seconds of a long phoneme's extra length held at the peak (0: none)
     rest: np.ndarray  # [shape=(C,)]
 
 
@@ -209,6 +219,8 @@ class DamModel:
     anticipation_limit : float or None, seconds before its start an instance may first
         influence a frame (a window; None: no limit)
     min_duration : float, seconds, floor of the duration in u and the spans (default 0: none)
+    plateau : float, seconds, the most of a long phoneme's extra length held at
+        its dominance's peak (default 0: none)
     output_form : {"sum", "normalised"}
     truncation : float, spans beyond which an instance is ignored
     duration_cap : float, seconds, cap on the duration used for spans
@@ -241,6 +253,7 @@ class DamModel:
     duration_exponent: float = 1.0
     anticipation_limit: float | None = None
     min_duration: float = 0.0
+    plateau: float = 0.0
     fallbacks: Mapping[str, str] = field(default_factory=dict)
     mean_durations: Mapping[str, float] = field(default_factory=dict)
     metadata: Mapping[str, Any] = field(default_factory=dict)
@@ -311,9 +324,9 @@ class DamModel:
 
     def reach(self) -> float:
         """Seconds from its centre that an instance can influence frames, at most:
-        ``truncation * max_sigma * duration_cap + max |offset|``."""
+        ``truncation * max_sigma * duration_cap + max |offset| + plateau / 2``."""
         shift = 0.0 if self.offset is None else float(np.abs(self.offset).max())
-        return self.truncation * self.max_span() * self.duration_cap + shift
+        return self.truncation * self.max_span() * self.duration_cap + shift + 0.5 * self.plateau
 
     def anticipation(self) -> float:
         """Seconds before an instance's *start* that it can first influence a
@@ -381,6 +394,8 @@ class DamModel:
             lead=float(self.lead),
             window=math.inf if self.anticipation_limit is None else float(self.anticipation_limit),
             min_duration=float(self.min_duration),
+            duration_cap=float(self.duration_cap),
+            plateau=float(self.plateau),
             rest=np.array(self.rest_pose, dtype=np.float64),
         )
         object.__setattr__(self, "_kernel_args", args)  # frozen dataclass
@@ -427,6 +442,7 @@ class DamModel:
             **({} if self.duration_exponent == 1.0 else {"duration_exponent": self.duration_exponent}),
             **({} if self.anticipation_limit is None else {"anticipation_limit": self.anticipation_limit}),
             **({} if self.min_duration == 0.0 else {"min_duration": self.min_duration}),
+            **({} if self.plateau == 0.0 else {"plateau": self.plateau}),
             "output_form": self.output_form,
             "truncation": self.truncation,
             "duration_cap": self.duration_cap,
@@ -573,6 +589,10 @@ def _validate(model: DamModel) -> None:
     if isinstance(floor, bool) or not isinstance(floor, (int, float)) or not (math.isfinite(floor) and floor >= 0):
         raise ModelError(f"min_duration: expected seconds >= 0, got {floor!r}")
     put("min_duration", float(floor))
+    plateau = model.plateau
+    if isinstance(plateau, bool) or not isinstance(plateau, (int, float)) or not (math.isfinite(plateau) and 0 <= plateau <= 10):
+        raise ModelError(f"plateau: expected seconds in [0, 10], got {plateau!r}")
+    put("plateau", float(plateau))
     if model.weight is not None:
         weight = _array("weight", model.weight, positive=True)
         if weight.shape not in ((K,), (K, C)):

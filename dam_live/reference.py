@@ -49,6 +49,9 @@ def evaluate_reference(
     mu = instances.mu[None, :, None]  # (1, N, 1)
     dt = t - mu  # (T, N, 1)
     tau = dt - model.offset_array()[cls][None]  # (T, N, C): the dominance's own centre
+    if model.plateau:
+        half = 0.5 * np.clip(instances.dur - model.duration_cap, 0.0, model.plateau)[None, :, None]
+        tau = np.sign(tau) * np.maximum(np.abs(tau) - half, 0.0)
     before, after = model.span_arrays()  # (K, C)
     span = np.where(tau <= 0, before[cls][None], after[cls][None]) * instances.dspan[None, :, None]
     x = np.abs(tau) / span

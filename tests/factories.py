@@ -34,6 +34,7 @@ def random_model(
     duration_exponent: float = 1.0,
     anticipation_limit: float | None = None,
     min_duration: float = 0.0,
+    plateau: float = 0.0,
 ) -> DamModel:
     """A random valid model; *weighted* adds dominance weights of the spans' shape.
 
@@ -84,6 +85,8 @@ def random_model(
         model = model.replace(anticipation_limit=anticipation_limit)
     if min_duration:
         model = model.replace(min_duration=min_duration)
+    if plateau:
+        model = model.replace(plateau=plateau)
     return model
 
 

@@ -36,6 +36,7 @@ CASES = [
     dict(output_form="normalised", asymmetric=True, offsets=True, taper=True, anticipation_limit=0.1, lead=0.02),
     dict(output_form="sum", per_channel=True, power="class", anticipation_limit=0.05),
     dict(output_form="normalised", offsets=True, taper=True, anticipation_limit=0.1, min_duration=0.06),
+    dict(output_form="normalised", per_channel=True, offsets=True, taper=True, plateau=1.0, duration_exponent=0.0),
 ]
 
 
@@ -65,7 +66,7 @@ def test_block_kernel_fades_like_reference(rng):
     )
 
 
-@pytest.mark.parametrize("case", CASES[:4] + CASES[-13:])
+@pytest.mark.parametrize("case", CASES[:4] + CASES[-14:])
 def test_many_streams_kernel_equals_reference(rng, case):
     model = random_model(rng, n_channels=7, **case)
     n_streams, capacity = 9, 48

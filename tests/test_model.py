@@ -41,7 +41,7 @@ def test_dominance_weights_round_trip_and_default_to_ones(tmp_path, rng):
 def test_general_dominance_fields_round_trip_and_stay_absent_when_unused(tmp_path, rng):
     model = random_model(rng, output_form="normalised", per_channel=True, asymmetric=True, weighted=True,
                          offsets=True, power="class", taper=True, duration_exponent=0.5, hold_ends=1.5,
-                         anticipation_limit=0.1, min_duration=0.04)
+                         anticipation_limit=0.1, min_duration=0.04, plateau=2.0)
     path = tmp_path / "general.json"
     model.save(path)
     loaded = load_model(path)
@@ -51,7 +51,7 @@ def test_general_dominance_fields_round_trip_and_stay_absent_when_unused(tmp_pat
     assert (loaded.taper, loaded.duration_exponent, loaded.hold_ends, loaded.clamp) == (True, 0.5, 1.5, 1.5)
     plain = random_model(rng)
     absent = {"offset", "power", "taper", "duration_exponent", "hold_ends", "dominance", "anticipation_limit",
-              "min_duration"}
+              "min_duration", "plateau"}
     assert not absent & set(plain.to_dict())  # files without them stay readable by older versions
     assert np.array_equal(plain.power_array(), np.full(plain.n_classes, 2.0)) and plain.clamp == np.inf
     assert np.array_equal(random_model(rng, dominance="exponential").power_array(), np.ones(plain.n_classes))
@@ -122,6 +122,7 @@ def _bad(tmp_path, mutate):
         (lambda d: d.update(hold_ends=-1.0), "hold_ends"),
         (lambda d: d.update(anticipation_limit=0.0), "anticipation_limit"),
         (lambda d: d.update(min_duration=5.0), "min_duration"),
+        (lambda d: d.update(plateau=-1.0), "plateau"),
         (lambda d: d.update(colour="red"), "colour"),
         (lambda d: d["coefficients"][0][0].__setitem__(0, None), "coefficients"),
     ],

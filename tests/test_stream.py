@@ -32,7 +32,7 @@ def test_streamed_frames_equal_offline_behind_watermark(seed, form, onset_only, 
                              lead=float(rng.uniform(-0.05, 0.05)), offsets=True, power="class",
                              taper=bool(rng.integers(2)), duration_exponent=float(rng.choice([0.0, 0.5, 1.0])),
                              anticipation_limit=float(rng.choice([0.05, 0.1, 0.3])) if rng.integers(2) else None,
-                             min_duration=float(rng.choice([0.0, 0.05])))
+                             min_duration=float(rng.choice([0.0, 0.05])), plateau=float(rng.choice([0.0, 1.0])))
     events = random_events(rng, int(rng.integers(1, 40)), onset_only=onset_only)
     times = frame_times(events[-1].start + 1.0, fps)
     stream = StreamingEvaluator(model)

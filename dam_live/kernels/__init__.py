@@ -56,7 +56,9 @@ passed whole to the wrappers, unpacked in this order to the kernels):
   ``mu + lead - dur / 2``) and ``window``, the anticipation limit (seconds;
   inf: none): an instance counts from ``window`` seconds before its start,
   faded in with a smoothstep; ``min_duration`` (seconds): the animeme's
-  normalised time is ``(t - mu) / max(dur, min_duration)``;
+  normalised time is ``(t - mu) / max(dur, min_duration)``; ``duration_cap``
+  and ``plateau`` (seconds): an instance longer than the cap holds its
+  dominance's peak over ``min(dur - cap, plateau)`` seconds around its centre;
 - ``rest`` float64 (C,);
 
 and last the output ``out`` float64 (T, C) or (S, C).

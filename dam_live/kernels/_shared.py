@@ -46,6 +46,20 @@ def _window_weight(t, mu, dur, lead, window):
 
 
 @njit(cache=True, inline="always")
+def _plateau_tau(tau, dur, duration_cap, plateau):
+    """tau measured from the edges of a long phoneme's held middle stretch
+    (``min(dur - cap, plateau)`` seconds around the centre; 0 inside it)."""
+    if plateau == 0.0 or dur <= duration_cap:
+        return tau
+    half = 0.5 * min(dur - duration_cap, plateau)
+    if tau > half:
+        return tau - half
+    if tau < -half:
+        return tau + half
+    return 0.0
+
+
+@njit(cache=True, inline="always")
 def _dominance(dt, span, power):
     """Unweighted dominance at dt from the centre, ``exp(-(|dt| / span)**p / p)``:
     the Gaussian (p = 2) and exponential (p = 1) exactly as they always were."""
@@ -58,7 +72,8 @@ def _dominance(dt, span, power):
 
 @njit(cache=True, inline="always")
 def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, offset, power, cut, scale,
-                truncation, shared_span, clamp, lead, window, min_duration, acc, numerator, denominator):
+                truncation, shared_span, clamp, lead, window, min_duration, duration_cap, plateau, acc, numerator,
+                denominator):
     """Add one instance's dominance-weighted animeme at time t.
 
     The dominance of channel c is ``weight * (shape - cut) * scale`` at
@@ -75,7 +90,7 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
     p = power[k]
     if shared_span:
         # One span (per side) and offset for every channel: test the truncation before any work.
-        tau = dt - offset[k, 0]
+        tau = _plateau_tau(dt - offset[k, 0], dur, duration_cap, plateau)
         span = (span_before[k, 0] if tau <= 0.0 else span_after[k, 0]) * dspan
         if abs(tau) > truncation * span:
             return
@@ -95,7 +110,7 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
             denominator[c] += d
     else:
         for c in range(n_channels):
-            tau = dt - offset[k, c]
+            tau = _plateau_tau(dt - offset[k, c], dur, duration_cap, plateau)
             if tau <= 0.0:
                 span = span_before[k, c] * dspan
             else:

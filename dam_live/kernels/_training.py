@@ -26,7 +26,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ._shared import _dominance, _window_weight
+from ._shared import _dominance, _plateau_tau, _window_weight
 
 
 @njit(cache=True)
@@ -61,13 +61,23 @@ def _class_support(span_before, span_after, offset, truncation):
     return support, shift
 
 
+@njit(cache=True, inline="always")
+def _held_half(dur, duration_cap, plateau):
+    """Half the held middle stretch of an instance (see _shared._plateau_tau)."""
+    if plateau == 0.0 or dur <= duration_cap:
+        return 0.0
+    return 0.5 * min(dur - duration_cap, plateau)
+
+
 @njit(cache=True)
-def _window_reach(dspan, j0, j1, support, shift):
+def _window_reach(dspan, dur, j0, j1, support, shift, duration_cap, plateau):
     """Seconds around a frame that can hold an instance reaching it (one utterance)."""
     reach = 0.0
+    held = 0.0
     for j in range(j0, j1):
         reach = max(reach, dspan[j])
-    return reach * support.max() + shift.max()
+        held = max(held, _held_half(dur[j], duration_cap, plateau))
+    return reach * support.max() + shift.max() + held
 
 
 @njit(cache=True, inline="always")
@@ -132,7 +142,7 @@ def _cholesky_solve(a, b):
 @njit(cache=True)
 def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before,
                     span_after, weight, offset, power, cut, scale, order, truncation, epsilon, normalised,
-                    clamp, lead, window, min_duration, targets, gram, rhs, support, shift):
+                    clamp, lead, window, min_duration, duration_cap, plateau, targets, gram, rhs, support, shift):
     n_coef = order + 1
     n_channels = targets.shape[1]
     n_groups = gram.shape[0]
@@ -144,7 +154,7 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
     kk = np.empty(most, np.int64)
     for q in range(q0, q1):
         j0, j1 = instance_offsets[q], instance_offsets[q + 1]
-        reach = _window_reach(dspan, j0, j1, support, shift)
+        reach = _window_reach(dspan, dur, j0, j1, support, shift, duration_cap, plateau)
         lo = j0
         for i in range(frame_offsets[q], frame_offsets[q + 1]):
             t = times[i]
@@ -158,8 +168,8 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                     dt = t - mu[j]
                     k = cls[j]
                     win = _window_weight(t, mu[j], dur[j], lead, window)
-                    if win > 0.0 and abs(dt) <= support[k] * dspan[j] + shift[k]:
-                        tau = dt - offset[k, g]
+                    if win > 0.0 and abs(dt) <= support[k] * dspan[j] + shift[k] + _held_half(dur[j], duration_cap, plateau):
+                        tau = _plateau_tau(dt - offset[k, g], dur[j], duration_cap, plateau)
                         if tau <= 0.0:
                             span = span_before[k, g] * dspan[j]
                         else:
@@ -199,7 +209,7 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
 @njit(cache=True, parallel=True)
 def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
               weight, offset, power, cut, scale, order, truncation, epsilon, normalised, clamp, lead, window,
-              min_duration, targets, gram, rhs, n_chunks):
+              min_duration, duration_cap, plateau, targets, gram, rhs, n_chunks):
     """Add the DAM animeme-step normal equations to gram and rhs.
 
     Column 0 of the design is the rest pose (an intercept of ones); column
@@ -216,8 +226,8 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
     for c in prange(n_chunks):
         _dam_gram_chunk(bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan,
                         instance_offsets, span_before, span_after, weight, offset, power, cut, scale, order,
-                        truncation, epsilon, normalised, clamp, lead, window, min_duration, targets, grams[c],
-                        rhss[c], support, shift)
+                        truncation, epsilon, normalised, clamp, lead, window, min_duration, duration_cap, plateau,
+                        targets, grams[c], rhss[c], support, shift)
     for c in range(n_chunks):
         gram += grams[c]
         rhs += rhss[c]
@@ -226,8 +236,8 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
 @njit(cache=True)
 def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
                     span_before, span_after, weight, offset, power, cut, scale, dcut, rest, truncation,
-                    epsilon, normalised, clamp, lead, window, min_duration, want_lead, want_power, targets, pred,
-                    grad_before,
+                    epsilon, normalised, clamp, lead, window, min_duration, duration_cap, plateau, want_lead,
+                    want_power, targets, pred, grad_before,
                     grad_after, grad_weight, grad_offset, grad_power, support, shift):
     n_coef = coef.shape[1]
     n_channels = coef.shape[2]
@@ -244,7 +254,7 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
     lead_grad = 0.0  # dE/dlead (the parameter lead is the lead in mu)
     for q in range(q0, q1):
         j0, j1 = instance_offsets[q], instance_offsets[q + 1]
-        reach = _window_reach(dspan, j0, j1, support, shift)
+        reach = _window_reach(dspan, dur, j0, j1, support, shift, duration_cap, plateau)
         lo = j0
         for i in range(frame_offsets[q], frame_offsets[q + 1]):
             t = times[i]
@@ -256,7 +266,7 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                 dt = t - mu[j]
                 k = cls[j]
                 win = _window_weight(t, mu[j], dur[j], lead, window)  # fixed: it follows the start
-                if win == 0.0 or abs(dt) > support[k] * dspan[j] + shift[k]:
+                if win == 0.0 or abs(dt) > support[k] * dspan[j] + shift[k] + _held_half(dur[j], duration_cap, plateau):
                     j += 1
                     continue
                 p = power[k]
@@ -265,7 +275,7 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                 e = ds = do = dp = 0.0
                 any_inside = False
                 for c in range(n_channels):
-                    tau = dt - offset[k, c]
+                    tau = _plateau_tau(dt - offset[k, c], dur[j], duration_cap, plateau)
                     before = tau <= 0.0
                     span = (span_before[k, c] if before else span_after[k, c]) * dspan[j]
                     if span != last_span or tau != last_tau:  # channels sharing both share the exp
@@ -344,8 +354,8 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
 @njit(cache=True, parallel=True)
 def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
               span_after, weight, offset, power, cut, scale, dcut, rest, truncation, epsilon, normalised, clamp,
-              lead, window, min_duration, want_lead, want_power, targets, pred, grad_before, grad_after,
-              grad_weight, grad_offset, grad_power, grad_lead, n_chunks):
+              lead, window, min_duration, duration_cap, plateau, want_lead, want_power, targets, pred, grad_before,
+              grad_after, grad_weight, grad_offset, grad_power, grad_lead, n_chunks):
     """Squared error of DAM against targets, its prediction and gradients.
 
     Returns sum (w - y)**2 and writes pred (T, C); adds dE/dlog(sigma) to
@@ -370,8 +380,8 @@ def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
         losses[c], leads[c] = _dam_loss_chunk(
             bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan, instance_offsets,
             coef, span_before, span_after, weight, offset, power, cut, scale, dcut, rest, truncation, epsilon,
-            normalised, clamp, lead, window, min_duration, want_lead, want_power, targets, pred, befores[c],
-            afters[c],
+            normalised, clamp, lead, window, min_duration, duration_cap, plateau, want_lead, want_power, targets,
+            pred, befores[c], afters[c],
             weights[c], offsets[c], powers[c], support, shift)
     loss = 0.0
     for c in range(n_chunks):

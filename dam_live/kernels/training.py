@@ -115,7 +115,8 @@ def _dominance_params(span_before, weight, offset, power, taper, truncation):
 
 def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
                    *, order, truncation, epsilon, normalised, targets, channel_shared, weight=None, offset=None,
-                   power=None, taper=False, clamp=math.inf, window=math.inf, lead=0.0, min_duration=0.0):
+                   power=None, taper=False, clamp=math.inf, window=math.inf, lead=0.0, min_duration=0.0,
+                   duration_cap=0.3, plateau=0.0):
     """Normal equations of the DAM animeme step (see :func:`._training._dam_gram`).
 
     The dominance is the model's general one (:mod:`dam_live.model`):
@@ -126,7 +127,9 @@ def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     *window* the anticipation limit (seconds before an instance's start,
     ``mu + lead - dur / 2``, that it first counts; inf: none; *lead* is the
     lead already subtracted from *mu*, so the window follows the start), and
-    *min_duration* the floor of the duration in the normalised time.
+    *min_duration* the floor of the duration in the normalised time, and
+    *plateau* the most seconds of an instance's length beyond *duration_cap*
+    held at its dominance's peak.
 
     Returns
     -------
@@ -146,7 +149,7 @@ def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets,
             span_before, span_after, weight, offset, power, cut, scale, int(order), float(truncation),
             float(epsilon), bool(normalised), float(clamp), float(lead), float(window), float(min_duration),
-            targets, gram, rhs)
+            float(duration_cap), float(plateau), targets, gram, rhs)
     if _serial(*targets.shape):
         _dam_gram_chunk(0, frame_offsets.shape[0] - 1, *args,
                         *_class_support(span_before, span_after, offset, float(truncation)))
@@ -171,7 +174,7 @@ class DamLoss(NamedTuple):
 def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
                    span_after, rest, *, truncation, epsilon, normalised, targets, want_lead=True,
                    weight=None, offset=None, power=None, taper=False, clamp=math.inf, window=math.inf,
-                   lead=0.0, min_duration=0.0, want_power=False) -> DamLoss:
+                   lead=0.0, min_duration=0.0, duration_cap=0.3, plateau=0.0, want_power=False) -> DamLoss:
     """DAM squared error, prediction and gradients (see :func:`._training._dam_loss`),
     with the general dominance of :func:`train_dam_gram`."""
     times, targets, coef = _f64(times, 1), _f64(targets, 2), _f64(coef, 3)
@@ -188,7 +191,7 @@ def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets, coef,
             span_before, span_after, weight, offset, power, cut, scale, dcut, _f64(rest, 1), float(truncation),
             float(epsilon), bool(normalised), float(clamp), float(lead), float(window), float(min_duration),
-            bool(want_lead),
+            float(duration_cap), float(plateau), bool(want_lead),
             bool(want_power), targets, pred,
             *grads, grad_power)
     if _serial(*targets.shape):

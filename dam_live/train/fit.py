@@ -97,6 +97,7 @@ FIT_DEFAULTS: dict[str, Any] = {
     "duration_exponent": 1.0,
     "anticipation_limit": None,
     "min_duration": 0.0,
+    "plateau": 0.0,
     "fix_rest": False,
     "refine": True,
     "validation_patience": 10,
@@ -341,7 +342,7 @@ def fit_settings(model: DamModel) -> dict[str, Any]:
             order=model.order, output_form=model.output_form, truncation=model.truncation,
             duration_cap=model.duration_cap, epsilon=model.epsilon, hold_ends=model.hold_ends,
             dominance=model.dominance, taper=model.taper, duration_exponent=model.duration_exponent,
-            anticipation_limit=model.anticipation_limit, min_duration=model.min_duration,
+            anticipation_limit=model.anticipation_limit, min_duration=model.min_duration, plateau=model.plateau,
         )
     for key in ("sigma_bounds", "lead_bounds", "weight_bounds", "power_bounds", "offset_bounds"):
         settings[key] = tuple(settings[key])
@@ -380,6 +381,8 @@ def _check_settings(s: Mapping[str, Any]) -> None:
     hold = s["hold_ends"]
     if not isinstance(hold, bool) and not (isinstance(hold, (int, float)) and math.isfinite(hold) and hold > 0):
         raise bad("hold_ends", "expected True, False or a clamp h > 0")
+    if isinstance(s["plateau"], bool) or not isinstance(s["plateau"], (int, float)) or not 0.0 <= s["plateau"] <= 10.0:
+        raise bad("plateau", "expected seconds in [0, 10]")
     floor = s["min_duration"]
     if isinstance(floor, bool) or not isinstance(floor, (int, float)) or not 0.0 <= floor <= s["duration_cap"]:
         raise bad("min_duration", "expected seconds in [0, duration_cap]")
@@ -460,6 +463,7 @@ class _Problem:
         return dict(
             weight=d.weight, offset=d.offset, power=d.power, taper=bool(self.s["taper"]), clamp=self.clamp,
             window=self.window, lead=float(d.lead), min_duration=float(self.s["min_duration"]),
+            duration_cap=float(self.s["duration_cap"]), plateau=float(self.s["plateau"]),
         )
 
     def animeme_step(self, d: Dominance) -> tuple[np.ndarray, np.ndarray]:
@@ -857,6 +861,8 @@ def fit_dam(
         min_duration (0.0 s) : floor of the duration in the animeme's
         normalised time and the spans (very short phonemes move the mouth no
         faster than this long ones).
+        plateau (0.0 s) : a phoneme longer than the duration cap holds its
+        dominance's peak over up to this many seconds of its extra length.
         anticipation_limit (None) : seconds before its start that a phoneme
         may first influence the face (the live lookahead the model is fitted
         for: streaming at it equals the offline output).
@@ -1035,6 +1041,7 @@ def fit_dam(
         duration_exponent=float(s["duration_exponent"]),
         anticipation_limit=None if s["anticipation_limit"] is None else float(s["anticipation_limit"]),
         min_duration=float(s["min_duration"]),
+        plateau=float(s["plateau"]),
         fallbacks=fallbacks,
         mean_durations=mean_durations(packed),
         metadata=meta,
