@@ -39,7 +39,7 @@ DEFAULTS = {
     "separate_spans": True, "per_channel_spans": False, "learn_lead": False,
     "learn_weights": False, "per_channel_weights": False, "hold_ends": False, "dominance": "gaussian",
     "fix_rest": False, "power": None, "learn_power": False, "offsets": None, "taper": False,
-    "duration_exponent": 1.0, "anticipation_limit": None,
+    "duration_exponent": 1.0, "anticipation_limit": None, "min_duration": 0.0, "plateau": 0.0,
 }
 
 
@@ -115,6 +115,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "seconds, as Cohen-Massaro's",
     )
     parser.add_argument(
+        "--min-duration", type=float, default=D["min_duration"], metavar="SECONDS",
+        help="floor of the duration in the animeme's time and the spans: shorter phonemes move the mouth no "
+        "faster than this long ones (default: 0, none)",
+    )
+    parser.add_argument(
+        "--plateau", type=float, default=D["plateau"], metavar="SECONDS",
+        help="a phoneme longer than the duration cap holds its dominance's peak over up to this many "
+        "seconds of its extra length (long vowels and silences; default: 0, none)",
+    )
+    parser.add_argument(
+        "--sigma-bounds", type=float, nargs=2, metavar=("LOW", "HIGH"),
+        help="bounds of the spans, in capped durations (default: 0.05 3)",
+    )
+    parser.add_argument(
         "--lookahead", type=float, metavar="SECONDS",
         help="fit for a live lookahead: no phoneme influences the face more than this before it starts, "
         "so streaming with this lookahead gives exactly the offline output (the fit sees what a "
@@ -148,6 +162,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"frames a phoneme needs for its own class (default: {D['min_frames']})",
     )
     parser.add_argument("--max-rounds", type=int, default=D["max_rounds"], help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--validation", type=float, metavar="FRACTION",
+        help="early stopping: hold out this share of the training utterances (the hash validation split), "
+        "keep the search's iterate that scores best on them, and report its iteration",
+    )
+    parser.add_argument(
+        "--iterations", type=int, metavar="N",
+        help="at most N iterations of the dominance search (e.g. the best iteration a --validation run reported)",
+    )
     parser.add_argument(
         "--tolerance", type=float, default=D["tolerance"],
         help=f"stop when E falls by less than this fraction per round (default: {D['tolerance']:g})",
@@ -196,15 +219,31 @@ def run(args: argparse.Namespace) -> int:
         metadata["name"] = args.name
     if args.credit:
         metadata["credit"] = args.credit
+    validation = None
+    if args.validation is not None:
+        from ..train.split import validation_split
+
+        if not 0.0 < args.validation < 1.0:
+            raise ConfigError(f"--validation must be between 0 and 1, got {args.validation}")
+        fit_ids, held_ids = validation_split([u.uid for u in utterances], fraction=args.validation)
+        by_id = {u.uid: u for u in utterances}
+        utterances, validation = [by_id[u] for u in fit_ids], [by_id[u] for u in held_ids]
+        metadata["training"]["validation_utterances"] = sorted(held_ids)
     start = None
     if args.start == "cohen-massaro":
         start = _cohen_massaro_start(utterances, args, progress)
+    extra = {}
+    if args.sigma_bounds:
+        extra["sigma_bounds"] = tuple(args.sigma_bounds)
+        extra["sigma_init"] = min(max(0.5, args.sigma_bounds[0]), args.sigma_bounds[1])
     result = fit_dam(
         utterances,
         channels=args.channels,
         progress=progress,
         metadata=metadata,
         start=start,
+        validation=validation,
+        max_iterations=args.iterations,
         order=args.order,
         output_form=args.form,
         ridge=args.ridge,
@@ -223,12 +262,15 @@ def run(args: argparse.Namespace) -> int:
         taper=args.taper,
         duration_exponent=args.duration_exponent,
         anticipation_limit=args.lookahead,
+        min_duration=args.min_duration,
+        plateau=args.plateau,
         fix_rest=args.fix_rest,
         lead=args.lead,
         min_frames=args.min_frames,
         max_rounds=args.max_rounds,
         tolerance=args.tolerance,
         significant_digits=args.digits,
+        **extra,
     )
     model = result.model
     model.save(args.out)
@@ -249,6 +291,10 @@ def run(args: argparse.Namespace) -> int:
         f"load {loaded:.1f} s, fit {result.seconds:.1f} s",
         file=err,
     )
+    if "validation" in info:
+        record = info["validation"]
+        print(f"dam-live train: validation RMSE {min(record['rmse']):.5f} on {record['n_utterances']} held-out "
+              f"utterances, lowest at iteration {record['best_iteration']}", file=err)
     print(f"dam-live train: wrote {args.out}", file=err)
     return 0
 

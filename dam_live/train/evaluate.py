@@ -191,11 +191,15 @@ def _check_disjoint(train: Sequence[Utterance], test: Sequence[Utterance]) -> No
 
 
 def recorded_training_uids(model: DamModel) -> set[str] | None:
-    """The utterance ids *model*'s metadata lists as its training data, or
+    """The utterance ids *model*'s metadata lists as its training data (the
+    utterances it was fitted on and those its fit was validated on), or
     None when it lists none (a hand-set model)."""
     training = model.metadata.get("training") if isinstance(model.metadata, Mapping) else None
     uids = training.get("utterances") if isinstance(training, Mapping) else None
-    return {str(u) for u in uids} if isinstance(uids, (list, tuple)) else None
+    if not isinstance(uids, (list, tuple)):
+        return None
+    held = training.get("validation_utterances") or ()
+    return {str(u) for u in uids} | {str(u) for u in held}
 
 
 def evaluate(

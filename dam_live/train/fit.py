@@ -101,6 +101,7 @@ FIT_DEFAULTS: dict[str, Any] = {
     "fix_rest": False,
     "refine": True,
     "validation_patience": 10,
+    "max_iterations": None,
     "lead": 0.0,
     "lead_bounds": (-0.2, 0.2),
     "min_frames": 25,
@@ -407,6 +408,8 @@ def _check_settings(s: Mapping[str, Any]) -> None:
     low, high = s["lead_bounds"]
     if not (-0.5 <= low <= s["lead"] <= high <= 0.5):
         raise bad("lead_bounds", f"expected -0.5 <= low <= lead ({s['lead']}) <= high <= 0.5")
+    if s["max_iterations"] is not None and not (isinstance(s["max_iterations"], int) and s["max_iterations"] >= 1):
+        raise bad("max_iterations", "expected None or an integer >= 1")
     for name in ("min_frames", "max_rounds", "dominance_iterations", "validation_patience"):
         if not (isinstance(s[name], int) and s[name] >= 1):
             raise bad(name, "expected an integer >= 1")
@@ -743,7 +746,7 @@ def _fit_projected(problem, spans, x, lower, upper, s, progress, validation=None
         return r.loss + problem.ridge_term(coef), spans.pack_gradient(r)
 
     history: list[float] = [objective(x)[0]]
-    limit = s["max_rounds"] * s["dominance_iterations"]
+    limit = s["max_iterations"] or s["max_rounds"] * s["dominance_iterations"]
     bar = _progress(limit, enabled=progress)
     best = record if record is not None else {}
     best.update(score=math.inf, x=x, iteration=0, scores=[])
@@ -877,6 +880,9 @@ def fit_dam(
         max_rounds (30), tolerance (1e-5), dominance_iterations (20) : the
         alternation stops after max_rounds or when E falls by less than
         tolerance (relative) in a round.
+        max_iterations (None) : the projected search's iteration limit
+        (default max_rounds * dominance_iterations), e.g. the best iteration
+        of a validated fit, to fit all the data as long.
         significant_digits (7) : coefficients, spans and rest pose are
         rounded to this many significant digits (None: not rounded).
 
