@@ -316,3 +316,17 @@ def test_validation_stops_the_search_where_held_out_error_is_lowest(rng):
 
     error = np.concatenate([predict_offline(result.model, u, CHANNELS) - u.values for u in held])
     assert float(np.sqrt(np.mean(error**2))) == pytest.approx(min(record["rmse"]), rel=1e-3)
+
+
+def test_the_pose_prior_pulls_each_class_toward_its_recorded_pose(rng):
+    from dam_live.train.baselines import fit_static
+
+    true = _true_model(rng, form="normalised")
+    utterances = _utterances(rng, true, n=6)
+    static = fit_static(utterances, channels=CHANNELS, classes=CLASSES, min_frames=1)
+    for fix_rest in (False, True):
+        free = _fit(utterances, true, order=0, fix_rest=fix_rest, max_rounds=2).model
+        held = _fit(utterances, true, order=0, fix_rest=fix_rest, max_rounds=2, pose_prior=1e7).model
+        pose = lambda m: m.rest_pose + m.coefficients[:, 0, :]  # noqa: E731
+        far = np.abs(pose(free) - static.poses).max()
+        assert np.abs(pose(held) - static.poses).max() < 1e-3 < far

@@ -75,6 +75,7 @@ FIT_DEFAULTS: dict[str, Any] = {
     "order": 3,
     "output_form": "normalised",
     "ridge": DEFAULT_RIDGE,
+    "pose_prior": 0.0,
     "truncation": 3.0,
     "duration_cap": 0.3,
     "epsilon": 1e-4,
@@ -394,8 +395,9 @@ def _check_settings(s: Mapping[str, Any]) -> None:
     for name in ("truncation", "duration_cap", "epsilon", "sigma_init", "tolerance"):
         if not (isinstance(s[name], (int, float)) and math.isfinite(s[name]) and s[name] > 0):
             raise bad(name, "expected a finite number > 0")
-    if not (isinstance(s["ridge"], (int, float)) and math.isfinite(s["ridge"]) and s["ridge"] >= 0):
-        raise bad("ridge", "expected a finite number >= 0")
+    for name in ("ridge", "pose_prior"):
+        if not (isinstance(s[name], (int, float)) and math.isfinite(s[name]) and s[name] >= 0):
+            raise bad(name, "expected a finite number >= 0")
     low, high = s["sigma_bounds"]
     if not (0 < low <= s["sigma_init"] <= high):
         raise bad("sigma_bounds", f"expected 0 < low <= sigma_init ({s['sigma_init']}) <= high")
@@ -452,6 +454,10 @@ class _Problem:
         self.window = math.inf if s["anticipation_limit"] is None else float(s["anticipation_limit"])
         self.penalty = np.full(1 + self.K * (self.M + 1), float(s["ridge"]))
         self.penalty[0] = 0.0  # the rest pose is not penalised
+        # The mean recorded pose of each class's frames (classes with none: the mean of all).
+        self.static = None
+        if s["pose_prior"] > 0:
+            self.static = _class_poses(packed, self.cls, n_classes)
         self.fixed_rest = None
         if s["fix_rest"]:
             # In the normalised form the rest pose only shows where every
@@ -480,19 +486,31 @@ class _Problem:
         solution = np.empty_like(rhs)
         for g in range(gram.shape[0]):
             system = gram[g] + np.diag(self.penalty)
+            columns = slice(None) if gram.shape[0] == 1 else slice(g, g + 1)
+            target = rhs[:, columns].copy()
+            if self.static is not None:
+                # lambda_p sum_k (r + a_k0 - s_k)^2: couples the rest pose (row 0) and each a_k0.
+                lam = float(self.s["pose_prior"])
+                a0 = 1 + np.arange(self.K) * (self.M + 1)
+                system[0, 0] += lam * self.K
+                system[0, a0] += lam
+                system[a0, 0] += lam
+                system[a0, a0] += lam
+                poses = self.static[:, columns]  # (K, c)
+                target[0] += lam * poses.sum(axis=0)
+                target[a0] += lam * poses
             # Classes no frame reaches have empty rows: the ridge (or this floor) keeps them at 0.
             empty = np.diag(system) == 0.0
             system[empty, empty] = 1.0
-            columns = slice(None) if gram.shape[0] == 1 else slice(g, g + 1)
             try:
                 # The system is symmetric positive definite; the numba Cholesky stays
                 # fast where a threaded LAPACK stalls on busy cores.
                 if self.fixed_rest is None:
-                    solution[:, columns] = cholesky_solve(system, rhs[:, columns])
+                    solution[:, columns] = cholesky_solve(system, target)
                 else:
-                    # Column 0 of the design is ones: Phi^T (y - r) = rhs - G[:, 0] r.
+                    # Column 0 of the system is the rest pose's: with it fixed, move its terms to the right.
                     rest = self.fixed_rest[columns]
-                    shifted = rhs[1:, columns] - np.outer(gram[g][1:, 0], rest)
+                    shifted = target[1:] - np.outer(system[1:, 0], rest)
                     solution[0, columns] = rest
                     solution[1:, columns] = cholesky_solve(
                         np.ascontiguousarray(system[1:, 1:]), np.ascontiguousarray(shifted)
@@ -514,8 +532,26 @@ class _Problem:
             want_power=want_power, **self._dominance_options(d),
         )
 
-    def ridge_term(self, coef: np.ndarray) -> float:
-        return float(self.s["ridge"]) * float(np.sum(coef * coef))
+    def ridge_term(self, coef: np.ndarray, rest: np.ndarray | None = None) -> float:
+        """The penalties of the objective at the animemes (the ridge, and the pose prior with *rest*)."""
+        term = float(self.s["ridge"]) * float(np.sum(coef * coef))
+        if self.static is not None and rest is not None:
+            term += float(self.s["pose_prior"]) * float(np.sum((rest + coef[:, 0, :] - self.static) ** 2))
+        return term
+
+
+def _class_poses(packed: Packed, cls: np.ndarray, n_classes: int) -> np.ndarray:
+    """Mean recorded pose [shape=(K, C)] of the frames of each class (the mean
+    of all frames for a class with none)."""
+    frame_class = np.empty(packed.n_frames, np.int64)
+    table = np.full(len(PHONEMES), -1, np.int64)
+    table[packed.phoneme] = cls  # phoneme -> class, as the instances map them
+    frame_class[:] = table[packed.frame_phoneme]
+    sums = np.zeros((n_classes, packed.targets.shape[1]))
+    np.add.at(sums, frame_class, packed.targets)
+    counts = np.bincount(frame_class, minlength=n_classes)[:, None]
+    mean = packed.targets.mean(axis=0)
+    return np.where(counts > 0, sums / np.maximum(counts, 1), mean)
 
 
 def _limits(spans: "_Spans") -> tuple[np.ndarray, np.ndarray]:
@@ -693,7 +729,7 @@ def _fit_alternating(problem, spans, x, lower, upper, s, progress):
     try:
         for rounds in range(1, s["max_rounds"] + 1):
             coef, rest = problem.animeme_step(spans.unpack(x))
-            penalty = problem.ridge_term(coef)
+            penalty = problem.ridge_term(coef, rest)
 
             def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
                 r = problem.loss(coef, rest, spans.unpack(z), want_power=spans.learn_power)
@@ -743,7 +779,7 @@ def _fit_projected(problem, spans, x, lower, upper, s, progress, validation=None
         coef, rest = problem.animeme_step(d)
         r = problem.loss(coef, rest, d, want_power=spans.learn_power)
         last.update(x=z.copy(), coef=coef, rest=rest, d=d)
-        return r.loss + problem.ridge_term(coef), spans.pack_gradient(r)
+        return r.loss + problem.ridge_term(coef, rest), spans.pack_gradient(r)
 
     history: list[float] = [objective(x)[0]]
     limit = s["max_iterations"] or s["max_rounds"] * s["dominance_iterations"]
@@ -839,6 +875,10 @@ def fit_dam(
         output_form ("normalised") : "sum" (the seed paper's words) or
         "normalised"; normalised won on held-out GRID data (MODEL_CARD.md).
         ridge (1.0) : lambda of the ridge term (summed-squared-error units).
+        pose_prior (0.0) : lambda of a penalty on each class's pose at its
+        centre (rest + a_0) away from the mean recorded pose of its frames:
+        a class that never dominates in the data (always mixed with its
+        neighbours) keeps a plausible pose when it is alone (a long phoneme).
         truncation (3.0), duration_cap (0.3 s), epsilon (1e-4) : as in the model.
         sigma_init (0.5), sigma_bounds ((0.05, 3.0)) : span start and bounds.
         per_channel_spans (False) : sigma of shape (K, C) instead of (K,)
@@ -944,7 +984,7 @@ def fit_dam(
     if start is not None:
         d0 = spans.unpack(x)
         coef0, rest0 = problem.animeme_step(d0)
-        start_objective = problem.loss(coef0, rest0, d0).loss + problem.ridge_term(coef0)
+        start_objective = problem.loss(coef0, rest0, d0).loss + problem.ridge_term(coef0, rest0)
     held_out = None
     if validation:
         if s["method"] != "projected":
