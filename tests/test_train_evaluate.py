@@ -151,3 +151,25 @@ def test_baselines_file_is_written_then_reused_and_refitted_when_stale(rng, tmp_
     evaluate(utterances[:20], model=given, baselines_file=path, log=lines.append)
     assert any("fitted on other training utterances" in line for line in lines)
     assert any("fitting the baselines" in line for line in lines)
+
+
+def test_card_tables_are_written_between_the_markers_and_rewritten_in_place(tmp_path):
+    from dam_live.train.evaluate import CARD_BEGIN, CARD_END, MODEL_ORDER, card_tables, write_card_tables
+
+    def entry(rmse):
+        return {"rmse": rmse, "ratio_to_dam": 0.02 / rmse, "per_channel": {"JawOpen": {"rmse": rmse * 2, "corr": 0.9}}}
+
+    report = {name: entry(0.02 + 0.001 * i) for i, name in enumerate(MODEL_ORDER)}
+    report.update(ratios={"dam/cohen_massaro": 0.98, "dam/mmm": 0.9, "dam_stream/cohen_massaro": 0.99,
+                          "dam_stream/mmm": 0.91}, dam_stream_at={"0.1": 0.021, "0.2": 0.0205, "0.3": 0.0203},
+                  n_test_utterances=3, n_test_frames=200, n_train_utterances=9, channels=["JawOpen"], lookahead=0.1)
+    card = tmp_path / "CARD.md"
+    card.write_text(f"# Card\n\nintro\n\n{CARD_BEGIN}\nold table\n{CARD_END}\n\n## Limitations\n\nkept\n")
+    write_card_tables(card, card_tables(report, command="dam-live eval ...", plot="fig.png"))
+    text = card.read_text()
+    assert "old table" not in text and "intro" in text and "## Limitations\n\nkept" in text
+    assert "| DAM (offline) | 0.02000 | 1.000 |" in text and "DAM / Cohen-Massaro = **0.980**" in text
+    assert "| RMSE | 0.02100 | 0.02050 | 0.02030 |" in text and "![" in text and "(fig.png)" in text
+    assert text.count(CARD_BEGIN) == 1 and text.count(CARD_END) == 1
+    write_card_tables(card, "new\n")  # again: replaced, not appended
+    assert card.read_text().count(CARD_BEGIN) == 1 and "new\n" in card.read_text()

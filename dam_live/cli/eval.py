@@ -63,6 +63,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--plot", metavar="PNG", help="draw one test utterance's curves against every model's")
     parser.add_argument("--plot-uid", metavar="ID", help="the utterance to draw (default: the first test one)")
     parser.add_argument(
+        "--card", metavar="FILE.md",
+        help="write the held-out tables (and --plot, linked by its path relative to the card) into this "
+        "model card, between its 'dam-live eval --card' markers (dam_live/models/MODEL_CARD.md)",
+    )
+    parser.add_argument(
         "--baselines", metavar="FILE.npz",
         help="reuse the baselines fitted into FILE by an earlier run on the same training utterances "
         "and channels, else fit them and save them there (Cohen-Massaro takes about half an hour "
@@ -80,7 +85,15 @@ def run(args: argparse.Namespace) -> int:
     from ..errors import ConfigError
     from ..io.dataset import load_dataset
     from ..model import load_default_model, load_model
-    from ..train.evaluate import DEFAULT_LOOKAHEAD, evaluate, format_report, plot_utterance, public_report
+    from ..train.evaluate import (
+        DEFAULT_LOOKAHEAD,
+        card_tables,
+        evaluate,
+        format_report,
+        plot_utterance,
+        public_report,
+        write_card_tables,
+    )
 
     lookahead = DEFAULT_LOOKAHEAD if args.lookahead is None else args.lookahead
     if not lookahead >= 0:
@@ -105,6 +118,13 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         uid = plot_utterance(report, args.plot, uid=args.plot_uid)
         log(f"drew {uid} into {args.plot}")
+    if args.card:
+        import os
+
+        plot = os.path.relpath(args.plot, os.path.dirname(os.path.abspath(args.card))) if args.plot else None
+        command = "dam-live eval " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["eval"] else ""
+        write_card_tables(args.card, card_tables(report, command=command, plot=plot))
+        log(f"wrote the held-out tables into {args.card}")
     if args.json:
         print(json.dumps(public_report(report), indent=1))
     else:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -50,6 +51,8 @@ __all__ = [
     "fit_baselines",
     "evaluate",
     "format_report",
+    "card_tables",
+    "write_card_tables",
     "plot_utterance",
 ]
 
@@ -406,6 +409,73 @@ def format_report(report: Mapping[str, Any]) -> str:
     if report.get("split"):
         lines.append(f"split: test if {report['split']['rule']}")
     return "\n".join(lines)
+
+
+#: The markers around the block of a model card that :func:`write_card_tables` rewrites.
+CARD_BEGIN = "<!-- begin: dam-live eval --card (generated: do not edit by hand) -->"
+CARD_END = "<!-- end: dam-live eval --card -->"
+
+
+def card_tables(report: Mapping[str, Any], *, command: str = "", plot: str | None = None) -> str:
+    """The held-out tables of a model card, in Markdown: every model's RMSE and
+    DAM's ratio to it, the streaming DAM at each lookahead, per-channel RMSE
+    (correlation), and the plot of one test utterance when *plot* names it."""
+    r = report["ratios"]
+    at = report.get("dam_stream_at", {})
+    lines = [
+        f"Held out: {report['n_test_utterances']} test utterances ({report['n_test_frames']} frames), "
+        f"{len(report['channels'])} channels; every model trained on the {report['n_train_utterances']} "
+        f"training utterances only. RMSE per frame and channel.",
+        "",
+    ]
+    if command:
+        lines += ["```", command, "```", ""]
+    lines += ["| model | RMSE | DAM / model |", "|---|---|---|"]
+    for name in MODEL_ORDER:
+        entry = report[name]
+        ratio = entry.get("ratio_to_dam")
+        label = _LABELS[name] + (f", {report['lookahead']:g} s lookahead" if name == "dam_stream" else "")
+        lines.append(f"| {label} | {entry['rmse']:.5f} | {'' if ratio is None else f'{ratio:.3f}'} |")
+    lines += [
+        "",
+        f"DAM / Cohen-Massaro = **{r['dam/cohen_massaro']:.3f}**, DAM / MMM = **{r['dam/mmm']:.3f}** "
+        f"(the paper: {PAPER_RATIOS['dam/cohen_massaro']:.2f} and {PAPER_RATIOS['dam/mmm']:.2f}); streaming "
+        f"DAM / Cohen-Massaro = **{r['dam_stream/cohen_massaro']:.3f}**, / MMM = {r['dam_stream/mmm']:.3f}.",
+        "",
+        "| streaming DAM, lookahead | " + " | ".join(f"{L} s" for L in at) + " |",
+        "|---|" + "---|" * len(at),
+        "| RMSE | " + " | ".join(f"{v:.5f}" for v in at.values()) + " |",
+        "",
+        "Per channel, RMSE (correlation); the lowest in bold:",
+        "",
+        "| channel | " + " | ".join(_LABELS[m] for m in MODEL_ORDER) + " |",
+        "|---|" + "---|" * len(MODEL_ORDER),
+    ]
+    for channel in [n for n in MAIN_CHANNELS if n in report["dam"]["per_channel"]]:
+        best = min(MODEL_ORDER, key=lambda m: report[m]["per_channel"][channel]["rmse"])
+        cells = []
+        for m in MODEL_ORDER:
+            entry = report[m]["per_channel"][channel]
+            text = f"{entry['rmse']:.4f}" + ("" if entry["corr"] is None else f" ({entry['corr']:.2f})")
+            cells.append(f"**{text}**" if m == best else text)
+        lines.append(f"| {channel} | " + " | ".join(cells) + " |")
+    if plot:
+        lines += ["", f"![recorded and synthesised curves of one test utterance]({plot})"]
+    return "\n".join(lines) + "\n"
+
+
+def write_card_tables(path: Any, tables: str) -> None:
+    """Put *tables* between the :data:`CARD_BEGIN` and :data:`CARD_END` lines of
+    the card at *path* (appended, with the markers, when it has none)."""
+    text = Path(path).read_text(encoding="utf-8") if Path(path).exists() else ""
+    block = f"{CARD_BEGIN}\n{tables}{CARD_END}\n"
+    if CARD_BEGIN in text and CARD_END in text:
+        head, rest = text.split(CARD_BEGIN, 1)
+        tail = rest.split(CARD_END, 1)[1].lstrip("\n")
+        text = head + block + ("\n" + tail if tail else "")
+    else:
+        text = text.rstrip("\n") + ("\n\n" if text else "") + block
+    Path(path).write_text(text, encoding="utf-8")
 
 
 def plot_utterance(report: Mapping[str, Any], path: str, *, uid: str | None = None) -> str:
