@@ -489,16 +489,17 @@ class _Problem:
             columns = slice(None) if gram.shape[0] == 1 else slice(g, g + 1)
             target = rhs[:, columns].copy()
             if self.static is not None:
-                # lambda_p sum_k (r + a_k0 - s_k)^2: couples the rest pose (row 0) and each a_k0.
+                # lambda_p sum_k sum_u (r + A_k(u) - s_k)^2 at the animeme's start, centre and end
+                # (pseudo-observations: rows of ones for r and u**m for class k's columns).
                 lam = float(self.s["pose_prior"])
-                a0 = 1 + np.arange(self.K) * (self.M + 1)
-                system[0, 0] += lam * self.K
-                system[0, a0] += lam
-                system[a0, 0] += lam
-                system[a0, a0] += lam
                 poses = self.static[:, columns]  # (K, c)
-                target[0] += lam * poses.sum(axis=0)
-                target[a0] += lam * poses
+                for u in _PRIOR_POINTS:
+                    powers = u ** np.arange(self.M + 1)
+                    for k in range(self.K):
+                        idx = np.concatenate([[0], 1 + k * (self.M + 1) + np.arange(self.M + 1)])
+                        row = np.concatenate([[1.0], powers])
+                        system[np.ix_(idx, idx)] += lam * np.outer(row, row)
+                        target[idx] += lam * np.outer(row, poses[k])
             # Classes no frame reaches have empty rows: the ridge (or this floor) keeps them at 0.
             empty = np.diag(system) == 0.0
             system[empty, empty] = 1.0
@@ -536,8 +537,14 @@ class _Problem:
         """The penalties of the objective at the animemes (the ridge, and the pose prior with *rest*)."""
         term = float(self.s["ridge"]) * float(np.sum(coef * coef))
         if self.static is not None and rest is not None:
-            term += float(self.s["pose_prior"]) * float(np.sum((rest + coef[:, 0, :] - self.static) ** 2))
+            for u in _PRIOR_POINTS:
+                pose = rest + np.einsum("kmc,m->kc", coef, u ** np.arange(self.M + 1))
+                term += float(self.s["pose_prior"]) * float(np.sum((pose - self.static) ** 2))
         return term
+
+
+#: Normalised times at which the pose prior holds an animeme near its class's recorded pose.
+_PRIOR_POINTS = (-0.5, 0.0, 0.5)
 
 
 def _class_poses(packed: Packed, cls: np.ndarray, n_classes: int) -> np.ndarray:
@@ -875,8 +882,9 @@ def fit_dam(
         output_form ("normalised") : "sum" (the seed paper's words) or
         "normalised"; normalised won on held-out GRID data (MODEL_CARD.md).
         ridge (1.0) : lambda of the ridge term (summed-squared-error units).
-        pose_prior (0.0) : lambda of a penalty on each class's pose at its
-        centre (rest + a_0) away from the mean recorded pose of its frames:
+        pose_prior (0.0) : lambda of a penalty on each class's pose at the
+        start, centre and end of its animeme (rest + A(u), u = -1/2, 0, 1/2)
+        away from the mean recorded pose of its frames:
         a class that never dominates in the data (always mixed with its
         neighbours) keeps a plausible pose when it is alone (a long phoneme).
         truncation (3.0), duration_cap (0.3 s), epsilon (1e-4) : as in the model.
