@@ -39,7 +39,7 @@ DEFAULTS = {
     "separate_spans": True, "per_channel_spans": False, "learn_lead": False,
     "learn_weights": False, "per_channel_weights": False, "hold_ends": False, "dominance": "gaussian",
     "fix_rest": False, "power": None, "learn_power": False, "offsets": None, "taper": False,
-    "duration_exponent": 1.0, "anticipation_limit": None, "min_duration": 0.0, "plateau": 0.0,
+    "duration_exponent": 1.0, "anticipation_limit": None, "min_duration": 0.0, "plateau": 0.0, "pose_prior": 0.0,
 }
 
 
@@ -64,6 +64,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"output form (default: {D['output_form']}; the paper's words describe 'sum')",
     )
     parser.add_argument("--ridge", type=float, default=D["ridge"], help=f"ridge strength lambda (default: {D['ridge']:g})")
+    parser.add_argument(
+        "--pose-prior", type=float, default=D["pose_prior"], metavar="LAMBDA",
+        help="hold each class's animeme (start, centre, end) near the mean recorded pose of its frames with this "
+        "weight: a class that never dominates in the data stays plausible alone (default: 0)",
+    )
     parser.add_argument(
         "--truncation", type=float, default=D["truncation"],
         help=f"spans beyond which an instance is ignored (default: {D['truncation']:g})",
@@ -247,6 +252,7 @@ def run(args: argparse.Namespace) -> int:
         order=args.order,
         output_form=args.form,
         ridge=args.ridge,
+        pose_prior=args.pose_prior,
         truncation=args.truncation,
         duration_cap=args.duration_cap,
         per_channel_spans=args.per_channel_spans,
