@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from dam_live.bench.train import measure_training_speed
+from dam_live.bench.train import QUICK_COHEN_MASSARO, measure_training_speed
 from dam_live.errors import ConfigError
 
 
@@ -26,3 +26,12 @@ def test_quick_measurement_on_the_shared_data(grid_dir):
     assert result["fit_seconds"] > 0 and result["total_seconds"] >= result["fit_seconds"]
     assert result["frames_per_second"] == pytest.approx(result["frames"] / result["fit_seconds"], rel=1e-2)
     assert 0 < result["train_rmse"] < 0.1 and result["channels"] >= 20
+    # Cohen-Massaro, fitted in the same run on the same utterances, within --quick's limits
+    assert result["cohen_massaro_fit_seconds"] > 0
+    assert result["cohen_massaro_settings"] == QUICK_COHEN_MASSARO
+    assert result["cohen_massaro_iterations"] <= (
+        QUICK_COHEN_MASSARO["max_shared_iterations"] + result["channels"] * QUICK_COHEN_MASSARO["max_iterations"]
+    )
+    assert 0 < result["cohen_massaro_train_rmse"] < 0.1
+    keys = list(result)
+    assert keys.index("cohen_massaro_fit_seconds") == keys.index("fit_seconds") + 1  # printed beside it

@@ -55,6 +55,60 @@ def test_cohen_massaro_fits_its_own_data(rng):
     np.testing.assert_allclose(fitted.target, true.target, atol=0.05)
 
 
+def _true_cohen_massaro(rng, channels=CHANNELS):
+    n = len(channels)
+    return CohenMassaro(
+        channels, CLASSES, FALLBACKS,
+        alpha=rng.uniform(0.5, 2.0, (K, n)), theta_back=rng.uniform(8, 30, (K, n)),
+        theta_fwd=rng.uniform(8, 30, (K, n)), offset=rng.uniform(-0.03, 0.03, (K, n)),
+        target=rng.uniform(0.0, 0.6, (K, n)),
+    )
+
+
+def test_cohen_massaro_fit_does_not_depend_on_the_threads(rng):
+    """Each channel's search is its own: one thread or several, the same numbers."""
+    train = _generated(_skeletons(rng, 6), _true_cohen_massaro(rng))
+    settings = {"channels": CHANNELS, "classes": CLASSES, "max_shared_iterations": 10, "max_iterations": 25}
+    one = fit_cohen_massaro(train, workers=1, **settings)
+    three = fit_cohen_massaro(train, workers=3, **settings)
+    for name in ("alpha", "theta_back", "theta_fwd", "offset", "target"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(three, name))
+    assert {k: v for k, v in one.info.items() if k != "fit_seconds"} == {
+        k: v for k, v in three.info.items() if k != "fit_seconds"
+    }
+    # the kept predictions are the model's own
+    assert one.info["train_rmse"] == pytest.approx(_rmse(one, train), rel=1e-9)
+
+
+def test_cohen_massaro_warm_start_continues_a_fit(rng):
+    train = _generated(_skeletons(rng, 8), _true_cohen_massaro(rng))
+    settings = {"channels": CHANNELS, "classes": CLASSES, "ridge": 1e-8, "tolerance": 1e-9}
+    first = fit_cohen_massaro(train, max_iterations=30, **settings)
+    assert first.info["shared_iterations"] > 0 and not first.info["warm_start"]
+    again = fit_cohen_massaro(train, max_iterations=30, start=first, **settings)
+    assert again.info["warm_start"] and again.info["shared_iterations"] == 0  # the start is complete
+    assert again.info["train_rmse"] <= first.info["train_rmse"] * (1 + 1e-9)
+    # a start without some channel: the shared stage runs to start that one
+    partial = CohenMassaro(
+        CHANNELS[:1], first.classes, first.fallbacks, first.alpha[:, :1], first.theta_back[:, :1],
+        first.theta_fwd[:, :1], first.offset[:, :1], first.target[:, :1],
+    )
+    mixed = fit_cohen_massaro(train, max_iterations=1, max_shared_iterations=3, start=partial, **settings)
+    assert mixed.info["warm_start"] and mixed.info["shared_iterations"] > 0
+
+
+def test_cohen_massaro_refuses_a_bad_start_or_thread_count(rng):
+    from dam_live.errors import TrainingError
+
+    train = _generated(_skeletons(rng, 2), _true_cohen_massaro(rng))
+    with pytest.raises(TrainingError, match="power"):
+        fit_cohen_massaro(train, channels=CHANNELS, classes=CLASSES, power=2.0, start=_true_cohen_massaro(rng))
+    with pytest.raises(TrainingError, match="fitted CohenMassaro"):
+        fit_cohen_massaro(train, channels=CHANNELS, classes=CLASSES, start="cm.npz")
+    with pytest.raises(TrainingError, match="workers"):
+        fit_cohen_massaro(train, channels=CHANNELS, classes=CLASSES, workers=0)
+
+
 def test_cohen_massaro_is_dam_with_order_zero():
     """DAM, normalised, M = 0, symmetric Gaussian spans, no truncation == CM with
     c = 2, alpha = 1, no offset, theta = 1 / (2 sigma^2 dspan^2) per instance and

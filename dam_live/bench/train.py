@@ -1,4 +1,4 @@
-"""How fast DAM trains: the figure ``dam-live bench --train`` prints."""
+"""How fast DAM trains, and its Cohen-Massaro baseline: the figures ``dam-live bench --train`` prints."""
 
 from __future__ import annotations
 
@@ -9,6 +9,9 @@ from typing import Any
 from ..errors import ConfigError
 
 __all__ = ["default_data_path", "measure_training_speed"]
+
+#: Cohen-Massaro's search limits under ``quick`` (its full fit takes minutes).
+QUICK_COHEN_MASSARO = {"max_shared_iterations": 5, "max_iterations": 10}
 
 
 def default_data_path() -> Path:
@@ -22,9 +25,10 @@ def measure_training_speed(
     quick: bool = False,
     channels: str = "mouth",
     recipe: str = "default_model",
+    cohen_massaro: bool = True,
     **settings: Any,
 ) -> dict[str, Any]:
-    """Time loading a data set and fitting DAM on all of it.
+    """Time loading a data set and fitting DAM on all of it, then Cohen-Massaro.
 
     Parameters
     ----------
@@ -36,6 +40,11 @@ def measure_training_speed(
     recipe : {"default_model", "cli"}
         The settings: those the embedded default model was trained with, or
         the defaults of ``dam-live train`` (:data:`~dam_live.train.fit.FIT_DEFAULTS`).
+    cohen_massaro : bool, default True
+        Also fit Cohen-Massaro (:func:`dam_live.train.baselines.fit_cohen_massaro`,
+        as ``dam-live eval`` does) on the same utterances, channels and
+        classes as DAM, in the same run; under ``quick`` with the search
+        limits of :data:`QUICK_COHEN_MASSARO`.
     **settings
         Passed to :func:`dam_live.train.fit.fit_dam`, over the recipe's.
 
@@ -48,7 +57,12 @@ def measure_training_speed(
         on three utterances), ``fit_seconds``, ``total_seconds`` (load +
         fit), ``frames_per_second`` (training frames over fit time),
         ``train_rmse``, ``threads`` (numba threads) and ``settings`` (the
-        settings that differ from :data:`dam_live.train.fit.FIT_DEFAULTS`).
+        settings that differ from :data:`dam_live.train.fit.FIT_DEFAULTS`);
+        with *cohen_massaro*, beside ``fit_seconds``:
+        ``cohen_massaro_fit_seconds``, ``cohen_massaro_iterations``,
+        ``cohen_massaro_train_rmse``, ``cohen_massaro_workers`` (threads),
+        ``cohen_massaro_settings`` (the limits used, {} for the defaults) and
+        ``cohen_massaro_warm_up_seconds``.
     """
     path = Path(data) if data is not None else default_data_path()
     if not path.exists():
@@ -72,7 +86,7 @@ def measure_training_speed(
     warm_up = time.perf_counter() - warm
     result = fit_dam(utterances, channels=channels, **chosen)
     info = result.info
-    return {
+    figures = {
         "data": str(path),
         "utterances": info["n_utterances"],
         "frames": info["n_frames"],
@@ -82,10 +96,39 @@ def measure_training_speed(
         "load_seconds": round(loaded, 3),
         "warm_up_seconds": round(warm_up, 3),
         "fit_seconds": round(result.seconds, 3),
+    }
+    if cohen_massaro:
+        figures.update(_time_cohen_massaro(utterances, result.model, quick))
+    figures.update({
         "total_seconds": round(loaded + result.seconds, 3),
         "frames_per_second": round(info["n_frames"] / result.seconds, 1),
         "train_rmse": round(result.train_rmse, 6),
         "threads": numba.get_num_threads(),
         "recipe": recipe,
         "settings": {k: v for k, v in chosen.items() if FIT_DEFAULTS.get(k) != v},
+    })
+    return figures
+
+
+def _time_cohen_massaro(utterances, model, quick: bool) -> dict[str, Any]:
+    """Fit Cohen-Massaro on DAM's utterances, channels and classes; its figures."""
+    import os
+
+    from ..train.baselines import fit_cohen_massaro
+
+    common = {"channels": tuple(model.channels), "classes": tuple(model.classes), "fallbacks": dict(model.fallbacks)}
+    limits = dict(QUICK_COHEN_MASSARO) if quick else {}
+    warm = time.perf_counter()  # numba cache load / compile of its kernels, on three utterances
+    fit_cohen_massaro(utterances[:3], max_shared_iterations=1, max_iterations=1, **common)
+    warm_up = time.perf_counter() - warm
+    started = time.perf_counter()
+    fitted = fit_cohen_massaro(utterances, **common, **limits)
+    seconds = time.perf_counter() - started
+    return {
+        "cohen_massaro_fit_seconds": round(seconds, 3),
+        "cohen_massaro_iterations": fitted.info["iterations"],
+        "cohen_massaro_train_rmse": round(fitted.info["train_rmse"], 6),
+        "cohen_massaro_workers": os.cpu_count() or 1,
+        "cohen_massaro_settings": limits,
+        "cohen_massaro_warm_up_seconds": round(warm_up, 3),
     }

@@ -17,8 +17,9 @@ reference's on the same clip; per-frame latency through the streaming API
 (p50, p99, microseconds); stream-frames/s of the many-streams kernel and
 how many 60 fps streams one core sustains; process start to first frame
 with a cold and a warm numba cache. Optional groups: --train (training time
-on the shared GRID data, skipped if absent) and --live (loopback latency,
-jitter and streams through real sockets).
+on the shared GRID data, skipped if absent: DAM with two recipes, and
+Cohen-Massaro's fit beside the first, on the same utterances) and --live
+(loopback latency, jitter and streams through real sockets).
 """
 
 
@@ -43,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     progress = (lambda message: print(f"bench: {message} ...", file=sys.stderr, flush=True))
     results = run_core_benchmarks(quick=args.quick, progress=progress)
     if args.train:
-        progress("training speed (dam-live train defaults)")
+        progress("training speed (dam-live train defaults, then Cohen-Massaro)")
         results["training"] = _training(args, "cli")
         progress("training speed (the default model's recipe)")
         results["training_default_model"] = _training(args, "default_model")
@@ -67,7 +68,8 @@ def _training(args: argparse.Namespace, recipe: str) -> dict:
         from ..bench.train import measure_training_speed
     except ImportError as error:
         return {"skipped": f"training benchmark not available ({error})"}
-    return measure_training_speed(data=args.data, quick=args.quick, recipe=recipe)
+    # Cohen-Massaro once, beside the dam-live train defaults' fit (same run, same utterances).
+    return measure_training_speed(data=args.data, quick=args.quick, recipe=recipe, cohen_massaro=recipe == "cli")
 
 
 def _live(args: argparse.Namespace) -> dict:

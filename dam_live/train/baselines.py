@@ -30,7 +30,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
+import time
 import zipfile
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
@@ -39,7 +41,7 @@ import numpy as np
 
 from ..errors import TrainingError
 from ..io.capture import Utterance
-from ..kernels.baselines import train_cm_loss, train_cm_projected, train_mmm_loss
+from ..kernels.baselines import train_cm_channel, train_cm_loss, train_mmm_loss
 from ..model import default_fallbacks
 from .channels import resolve_channels
 from .fit import Packed, choose_classes, class_table, common_channels, pack_utterances
@@ -167,9 +169,18 @@ def fit_cohen_massaro(
     max_iterations: int = 500,
     max_shared_iterations: int = 100,
     tolerance: float = 1e-5,
+    start: CohenMassaro | None = None,
+    workers: int | None = None,
     progress: bool = False,
 ) -> CohenMassaro:
     """Fit Cohen-Massaro by the alternation of models.md, inner step exact.
+
+    Two stages of bounded L-BFGS-B over log alpha, log theta and the offset,
+    the targets solved exactly inside every evaluation: first each class's
+    dominance shared by all channels (a start), then each channel's own
+    search from there. The channels are independent; their searches run in
+    *workers* threads at once (the kernel releases the GIL), and the result
+    does not depend on how many.
 
     Parameters
     ----------
@@ -183,106 +194,177 @@ def fit_cohen_massaro(
     max_shared_iterations : int, default 100, L-BFGS-B iterations at most of
         the first stage (class dominances shared by all channels: a start).
     max_iterations : int, default 500, L-BFGS-B iterations at most of each
-        channel's own search (the channels are independent).
+        channel's own search.
     tolerance : float, default 1e-5, stop when an iteration lowers the error
         by less than this fraction (DAM's rule).
+    start : CohenMassaro, optional
+        A fitted model to start each channel's search from (a warm start:
+        e.g. one fitted on part of these utterances, or on the same ones by
+        an earlier run). Its dominances are taken by class and channel name
+        and clipped into the bounds; its targets are not needed (they are
+        solved). The shared stage runs only when *start* lacks some of this
+        fit's classes or channels, to start those.
+    workers : int, optional
+        Threads for the channels' searches; default ``os.cpu_count()``.
+    progress : bool, default False, a tqdm bar on stderr.
 
     Returns
     -------
     CohenMassaro
+        ``info`` holds ``iterations`` (L-BFGS-B iterations of both stages),
+        ``shared_iterations``, ``evaluations`` (channel objective
+        evaluations), ``train_rmse``, ``n_utterances``, ``warm_start`` and
+        ``fit_seconds``.
+
+    Raises
+    ------
+    TrainingError
+        No utterances, unknown channels, a bad *start* or *workers*.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     from scipy.optimize import minimize
 
+    started = time.perf_counter()
     setup = _setup(utterances, channels, classes, fallbacks, min_frames)
     p = setup.packed
-    cls = setup.instance_class
+    cls = setup.instance_class.astype(np.int32)
     K, C = len(setup.classes), len(p.channels)
-    durations = np.bincount(cls, weights=p.dur, minlength=K) / np.maximum(np.bincount(cls, minlength=K), 1)
-    theta0 = np.clip(2.0 * math.log(2.0) / np.maximum(durations, 1e-3), *theta_bounds)
-    # Stage 1 shares each class's dominance across channels (4 K numbers); stage 2
-    # frees them per channel from there, one channel at a time.
-    start = np.concatenate([np.zeros(K), np.log(theta0), np.log(theta0), np.zeros(K)])
-    shared_bounds = (
-        [tuple(np.log(alpha_bounds))] * K + [tuple(np.log(theta_bounds))] * (2 * K) + [tuple(offset_bounds)] * K
-    )
+    if workers is None:
+        workers = os.cpu_count() or 1
+    if not (isinstance(workers, int) and workers >= 1):
+        raise TrainingError(f"workers must be a positive number of threads, got {workers!r}")
+    lower = np.repeat(np.array([math.log(alpha_bounds[0]), *[math.log(theta_bounds[0])] * 2, offset_bounds[0]]), K)
+    upper = np.repeat(np.array([math.log(alpha_bounds[1]), *[math.log(theta_bounds[1])] * 2, offset_bounds[1]]), K)
+    # One contiguous column per channel, packed once (the kernel reads a channel's frames in a row).
+    columns = [np.ascontiguousarray(p.targets[:, c]) for c in range(C)]
 
-    def unpack(z: np.ndarray):
-        parts = z.reshape(4, K, C)
-        return np.exp(parts[0]), np.exp(parts[1]), np.exp(parts[2]), np.ascontiguousarray(parts[3])
-
-    def broadcast(z: np.ndarray) -> np.ndarray:
-        return np.repeat(z.reshape(4, K, 1), C, axis=2).ravel()
-
-    history: list[float] = []
-    bar = _bar(max_shared_iterations + C * max_iterations, progress, "Cohen-Massaro")
-
-    def projected(z: np.ndarray):
-        alpha, tb, tf, off = unpack(z)
-        return train_cm_projected(
-            p.times, p.frame_offsets, cls, p.centre, p.instance_offsets, alpha, tb, tf, off,
-            power=power, ridge=ridge, targets=p.targets,
+    # The search is over z = (log alpha, log theta_back, log theta_fwd, offset in s). Measured:
+    # the offset in 0.1 s units makes L-BFGS-B converge in 40 % fewer evaluations to a 2 %
+    # lower training error and a 5 % higher validation error (it overfits): kept in seconds.
+    def evaluate(c: int, z: np.ndarray):
+        """Channel c at z [shape=(4 K,)]: (loss, dloss/dz, target (K,), pred (T,))."""
+        parts = z.reshape(4, K)
+        loss, pred, target, ga, gb, gf, go = train_cm_channel(
+            p.times, p.frame_offsets, cls, p.centre, p.instance_offsets, np.exp(parts[0]), np.exp(parts[1]),
+            np.exp(parts[2]), parts[3], power=power, ridge=ridge, targets=columns[c],
         )
+        return loss, np.concatenate([ga, gb, gf, go]), target, pred
 
-    def objective(z: np.ndarray):
-        loss, _, _, ga, gb, gf, go = projected(z)
-        return loss, np.concatenate([ga.ravel(), gb.ravel(), gf.ravel(), go.ravel()])
+    bounds = list(zip(lower, upper))
+    x0, missing = _cm_start(setup, p, cls, start, power, theta_bounds, lower, upper)
+    shared_stage = start is None or bool(missing.any())
+    bar = _bar((max_shared_iterations if shared_stage else 0) + C * max_iterations, progress, "Cohen-Massaro")
+    with ThreadPoolExecutor(max_workers=min(workers, C)) as pool:
+        try:
+            shared_iterations, shared_evaluations = 0, 0
+            if shared_stage:
+                def shared_objective(z: np.ndarray):
+                    # Every channel with the same dominances, summed in channel order (deterministic).
+                    results = list(pool.map(lambda c: evaluate(c, z), range(C)))
+                    return sum(r[0] for r in results), np.sum([r[1] for r in results], axis=0)
 
-    def shared_objective(z: np.ndarray):
-        loss, gradient = objective(broadcast(z))
-        return loss, gradient.reshape(4, K, C).sum(axis=2).ravel()
+                shared, shared_iterations, shared_evaluations = _search(
+                    shared_objective, _cm_defaults(setup, p, cls, theta_bounds), bounds, max_shared_iterations,
+                    tolerance, minimize, bar,
+                )
+                for c in range(C):
+                    x0[:, c] = np.where(missing[:, c], shared, x0[:, c]) if start is not None else shared
 
-    def search(function, x0, search_bounds, limit):
-        local: list[float] = []
+            def channel(c: int):
+                last: dict[str, Any] = {}
 
-        def callback(intermediate_result) -> None:  # the name makes scipy pass the OptimizeResult
-            local.append(float(intermediate_result.fun))
-            history.append(local[-1])
-            bar.update(1)
-            if len(local) > _PATIENCE and local[-1 - _PATIENCE] - local[-1] <= (
-                _PATIENCE * tolerance * local[-1 - _PATIENCE]
-            ):
-                raise StopIteration
+                def function(z: np.ndarray):
+                    loss, gradient, target, pred = evaluate(c, z)
+                    last.update(z=z.copy(), target=target, pred=pred)
+                    return loss, gradient
 
-        result = minimize(
-            function, x0, jac=True, method="L-BFGS-B", bounds=search_bounds, callback=callback,
-            options={"maxiter": limit, "ftol": 0.0, "gtol": 1e-10},
-        )
-        return np.clip(result.x, [b[0] for b in search_bounds], [b[1] for b in search_bounds])
+                x, iterations, evaluations = _search(function, x0[:, c], bounds, max_iterations, tolerance, minimize, bar)
+                if "z" not in last or not np.array_equal(last["z"], x):  # the search ended elsewhere
+                    function(x)
+                    evaluations += 1
+                return x, iterations, evaluations, last["target"], last["pred"]
 
-    def channel_objective(c: int, base: np.ndarray):
-        # Channels are independent: search each one's 4 K numbers alone.
-        def function(zc: np.ndarray):
-            z = base.copy()
-            z[:, :, c] = zc.reshape(4, K)
-            alpha, tb, tf, off = unpack(z.ravel())
-            loss, _, _, ga, gb, gf, go = train_cm_projected(
-                p.times, p.frame_offsets, cls, p.centre, p.instance_offsets, alpha, tb, tf, off,
-                power=power, ridge=ridge, targets=p.targets, channel=c,
-            )
-            return loss, np.stack([ga[:, c], gb[:, c], gf[:, c], go[:, c]]).ravel()
-
-        return function
-
-    try:
-        shared = search(shared_objective, start, shared_bounds, max_shared_iterations)
-        x = broadcast(shared).reshape(4, K, C)
-        for c in range(C):
-            x[:, :, c] = search(channel_objective(c, x), x[:, :, c].ravel(), shared_bounds, max_iterations).reshape(4, K)
-        x = x.ravel()
-    finally:
-        bar.close()
-    alpha, tb, tf, off = unpack(x)
-    target = projected(x)[2]
+            fitted = list(pool.map(channel, range(C)))
+        finally:
+            bar.close()
+    x = np.stack([f[0] for f in fitted], axis=1).reshape(4, K, C)
     model = CohenMassaro(
-        p.channels, setup.classes, setup.fallbacks, alpha, tb, tf, off, target, float(power),
+        p.channels, setup.classes, setup.fallbacks, np.exp(x[0]), np.exp(x[1]), np.exp(x[2]),
+        np.ascontiguousarray(x[3]), np.stack([f[3] for f in fitted], axis=1), float(power),
     )
-    train = model.predict_packed(p, setup.table)
+    pred = np.stack([f[4] for f in fitted], axis=1)
     model.info.update(
-        iterations=len(history),
-        train_rmse=float(np.sqrt(np.mean((train - p.targets) ** 2))),
+        iterations=shared_iterations + sum(f[1] for f in fitted),
+        shared_iterations=shared_iterations,
+        evaluations=shared_evaluations * C + sum(f[2] for f in fitted),
+        train_rmse=float(np.sqrt(np.mean((pred - p.targets) ** 2))),
         n_utterances=len(p.uids),
+        warm_start=start is not None,
+        fit_seconds=round(time.perf_counter() - started, 3),
     )
     return model
+
+
+def _cm_defaults(setup: _Setup, p: Packed, cls: np.ndarray, theta_bounds: tuple[float, float]) -> np.ndarray:
+    """The shared stage's start [shape=(4 K,)]: alpha 1, both rates ln 4 over
+    the class's mean duration (the dominance halves a half-phone away), offset 0."""
+    K = len(setup.classes)
+    durations = np.bincount(cls, weights=p.dur, minlength=K) / np.maximum(np.bincount(cls, minlength=K), 1)
+    theta0 = np.clip(2.0 * math.log(2.0) / np.maximum(durations, 1e-3), *theta_bounds)
+    return np.concatenate([np.zeros(K), np.log(theta0), np.log(theta0), np.zeros(K)])
+
+
+def _cm_start(setup, p, cls, start, power, theta_bounds, lower, upper) -> tuple[np.ndarray, np.ndarray]:
+    """Each channel's start [shape=(4 K, C)] from *start* (by class and
+    channel name, clipped into the bounds) and where it has none [bool, same shape]."""
+    K, C = len(setup.classes), len(p.channels)
+    x0 = np.repeat(_cm_defaults(setup, p, cls, theta_bounds)[:, None], C, axis=1)
+    missing = np.ones((4 * K, C), dtype=bool)
+    if start is None:
+        return x0, missing
+    if not isinstance(start, CohenMassaro):
+        raise TrainingError(f"start must be a fitted CohenMassaro, got {type(start).__name__}")
+    if float(start.power) != float(power):
+        raise TrainingError(
+            f"start was fitted with power {start.power:g}, this fit uses {power:g}: pass power={start.power:g} "
+            "or a start of the same power"
+        )
+    rows = {k: i for i, k in enumerate(start.classes)}
+    cols = {c: i for i, c in enumerate(start.channels)}
+    here = [a for a, k in enumerate(setup.classes) if k in rows]
+    there = [b for b, c in enumerate(p.channels) if c in cols]
+    pick = np.ix_([rows[setup.classes[a]] for a in here], [cols[p.channels[b]] for b in there])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        parts = (np.log(start.alpha), np.log(start.theta_back), np.log(start.theta_fwd), np.asarray(start.offset))
+    for part, values in enumerate(parts):
+        values = np.asarray(values, np.float64)[pick]
+        if not np.all(np.isfinite(values)):
+            raise TrainingError("start has non-finite or non-positive dominances: pass a fitted CohenMassaro")
+        x0[np.ix_([part * K + a for a in here], there)] = values
+        missing[np.ix_([part * K + a for a in here], there)] = False
+    return np.clip(x0, lower[:, None], upper[:, None]), missing
+
+
+def _search(function, x0, bounds, limit, tolerance, minimize, bar) -> tuple[np.ndarray, int, int]:
+    """Bounded L-BFGS-B from x0, stopped by DAM's relative-decrease rule:
+    (x, iterations, evaluations)."""
+    local: list[float] = []
+
+    def callback(intermediate_result) -> None:  # the name makes scipy pass the OptimizeResult
+        local.append(float(intermediate_result.fun))
+        bar.update(1)
+        if len(local) > _PATIENCE and local[-1 - _PATIENCE] - local[-1] <= (
+            _PATIENCE * tolerance * local[-1 - _PATIENCE]
+        ):
+            raise StopIteration
+
+    result = minimize(
+        function, x0, jac=True, method="L-BFGS-B", bounds=bounds, callback=callback,
+        options={"maxiter": limit, "ftol": 0.0, "gtol": 1e-10},
+    )
+    x = np.clip(result.x, [b[0] for b in bounds], [b[1] for b in bounds])
+    return x, len(local), int(result.nfev)
 
 
 # ---------------------------------------------------------------------------
