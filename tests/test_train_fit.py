@@ -330,3 +330,11 @@ def test_the_pose_prior_pulls_each_class_toward_its_recorded_pose(rng):
         pose = lambda m: m.rest_pose + m.coefficients[:, 0, :]  # noqa: E731
         far = np.abs(pose(free) - static.poses).max()
         assert np.abs(pose(held) - static.poses).max() < 1e-3 < far
+
+
+def test_silence_at_rest_holds_the_silence_animeme_at_zero(rng):
+    true = _true_model(rng, form="normalised")
+    utterances = _utterances(rng, true, n=6)
+    fitted = _fit(utterances, true, fix_rest=True, silence_at_rest=True, max_rounds=2).model
+    np.testing.assert_array_equal(fitted.coefficients[fitted.classes.index("sil")], 0.0)
+    assert np.abs(fitted.coefficients[fitted.classes.index("AA")]).max() > 0

@@ -40,6 +40,7 @@ DEFAULTS = {
     "learn_weights": False, "per_channel_weights": False, "hold_ends": False, "dominance": "gaussian",
     "fix_rest": False, "power": None, "learn_power": False, "offsets": None, "taper": False,
     "duration_exponent": 1.0, "anticipation_limit": None, "min_duration": 0.0, "plateau": 0.0, "pose_prior": 0.0,
+    "silence_at_rest": False,
 }
 
 
@@ -154,6 +155,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--fix-rest", action="store_true",
         help="rest pose = the mean recorded pose of the silence frames (not fitted): the face an idle "
         "stream shows",
+    )
+    parser.add_argument(
+        "--silence-at-rest", action="store_true",
+        help="the silence class's animeme is the rest pose all along: a silence holds the face at rest however "
+        "long it is (use with --fix-rest)",
     )
     parser.add_argument(
         "--hold-ends", nargs="?", const=True, default=False, type=float, metavar="H",
@@ -271,6 +277,7 @@ def run(args: argparse.Namespace) -> int:
         min_duration=args.min_duration,
         plateau=args.plateau,
         fix_rest=args.fix_rest,
+        silence_at_rest=args.silence_at_rest,
         lead=args.lead,
         min_frames=args.min_frames,
         max_rounds=args.max_rounds,

@@ -100,6 +100,7 @@ FIT_DEFAULTS: dict[str, Any] = {
     "min_duration": 0.0,
     "plateau": 0.0,
     "fix_rest": False,
+    "silence_at_rest": False,
     "refine": True,
     "validation_patience": 10,
     "max_iterations": None,
@@ -374,7 +375,7 @@ def _check_settings(s: Mapping[str, Any]) -> None:
     low, high = s["offset_bounds"]
     if not (-0.5 <= low <= 0.0 <= high <= 0.5):
         raise bad("offset_bounds", "expected -0.5 <= low <= 0 <= high <= 0.5 seconds")
-    for name in ("taper", "refine"):
+    for name in ("taper", "refine", "silence_at_rest"):
         if not isinstance(s[name], bool):
             raise bad(name, "expected True or False")
     beta = s["duration_exponent"]
@@ -454,6 +455,14 @@ class _Problem:
         self.window = math.inf if s["anticipation_limit"] is None else float(s["anticipation_limit"])
         self.penalty = np.full(1 + self.K * (self.M + 1), float(s["ridge"]))
         self.penalty[0] = 0.0  # the rest pose is not penalised
+        self.frozen = np.zeros(self.penalty.size, bool)
+        if s["silence_at_rest"]:
+            silence = int(cls[packed.phoneme == _PHONEME_INDEX["sil"]][0]) if np.any(
+                packed.phoneme == _PHONEME_INDEX["sil"]) else None
+            if silence is None:
+                raise TrainingError("silence_at_rest needs silence (sil) segments in the data")
+            # Its animeme's columns are dropped from the animeme step: their coefficients stay 0.
+            self.frozen[1 + silence * (self.M + 1) : 1 + (silence + 1) * (self.M + 1)] = True
         # The mean recorded pose of each class's frames (classes with none: the mean of all).
         self.static = None
         if s["pose_prior"] > 0:
@@ -503,6 +512,11 @@ class _Problem:
             # Classes no frame reaches have empty rows: the ridge (or this floor) keeps them at 0.
             empty = np.diag(system) == 0.0
             system[empty, empty] = 1.0
+            if self.frozen.any():  # held at 0: identity rows and columns, nothing on the right
+                system[self.frozen, :] = 0.0
+                system[:, self.frozen] = 0.0
+                system[self.frozen, self.frozen] = 1.0
+                target[self.frozen] = 0.0
             try:
                 # The system is symmetric positive definite; the numba Cholesky stays
                 # fast where a threaded LAPACK stalls on busy cores.
@@ -919,6 +933,10 @@ def fit_dam(
         for: streaming at it equals the offline output).
         fix_rest (False) : the rest pose is the mean recorded pose of the
         silence frames instead of a fitted intercept.
+        silence_at_rest (False) : the silence class's animeme is zero (the
+        rest pose) all along: a silence holds the face at rest however long
+        it is, instead of replaying the gestures the data has in silences
+        (breathing in before speech) stretched over its length.
         refine (True) : search the dominances; False fits only the animemes
         (exactly) for the start's dominances (with a Cohen-Massaro start:
         polynomial animemes on Cohen-Massaro's dominances).
