@@ -87,11 +87,7 @@ dominance's peak over its extra length, up to P seconds of it (tau is
 measured from the edges of a middle stretch of ``min(d - cap, P)``
 seconds): a long vowel or a long silence holds the mouth through its middle
 instead of leaving a stretch where only the tails of far dominances
-compete. Its animeme is then played as a phoneme of the cap's length would
-play it, split at its centre: the first half in the first cap/2 seconds,
-A(0) held through the middle, the second half in the last cap/2 seconds
-(``u = (dt -+ (d - cap)/2) / cap`` outside the middle, 0 inside), so a long
-silence does not stretch the gestures of a short one over its length.
+compete.
 
 With ``hold_ends`` the animeme is evaluated at u clamped to [-1/2, 1/2]
 (``true``) or to [-h, h] (a number h): it holds its end values outside its

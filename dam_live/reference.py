@@ -70,14 +70,7 @@ def evaluate_reference(
         opens = instances.mu + model.lead - 0.5 * instances.dur - limit  # window opens L before the start
         x = np.clip((t - opens[None, :, None]) / limit, 0.0, 1.0)
         dominance = dominance * (x * x * (3.0 - 2.0 * x))
-    u = dt / np.maximum(instances.dur, model.min_duration)[None, :, None]
-    if model.plateau:
-        # a phoneme longer than the cap holds A(0) in its middle, playing each half in cap/2 s at its edges
-        long = (instances.dur > model.duration_cap)[None, :, None]
-        held = 0.5 * np.maximum(instances.dur - model.duration_cap, 0.0)[None, :, None]
-        edged = (dt - np.clip(dt, -held, held)) / model.duration_cap
-        u = np.where(long, edged, u)
-    u = np.clip(u, -model.clamp, model.clamp)
+    u = np.clip(dt / np.maximum(instances.dur, model.min_duration)[None, :, None], -model.clamp, model.clamp)
     coefficients = model.coefficients[cls]  # (N, M+1, C)
     powers = u[..., None] ** np.arange(model.order + 1)  # (T, N, 1, M+1)
     animeme = np.einsum("tnxm,nmc->tnc", powers, coefficients)

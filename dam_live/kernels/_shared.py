@@ -60,23 +60,6 @@ def _plateau_tau(tau, dur, duration_cap, plateau):
 
 
 @njit(cache=True, inline="always")
-def _animeme_time(dt, dur, min_duration, duration_cap, plateau):
-    """(u, du/dt) of an instance at dt from its centre: ``dt / max(dur,
-    min_duration)``; with a plateau, a phoneme longer than the cap plays its
-    animeme's first half in its first cap/2 seconds and its second half in
-    its last cap/2 seconds, and holds A(0) between (du/dt = 0 there)."""
-    if plateau > 0.0 and dur > duration_cap:
-        half = 0.5 * (dur - duration_cap)
-        if dt > half:
-            return (dt - half) / duration_cap, 1.0 / duration_cap
-        if dt < -half:
-            return (dt + half) / duration_cap, 1.0 / duration_cap
-        return 0.0, 0.0
-    unit = max(dur, min_duration)
-    return dt / unit, 1.0 / unit
-
-
-@njit(cache=True, inline="always")
 def _dominance(dt, span, power):
     """Unweighted dominance at dt from the centre, ``exp(-(|dt| / span)**p / p)``:
     the Gaussian (p = 2) and exponential (p = 1) exactly as they always were."""
@@ -111,7 +94,7 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
         span = (span_before[k, 0] if tau <= 0.0 else span_after[k, 0]) * dspan
         if abs(tau) > truncation * span:
             return
-    u, _ = _animeme_time(dt, dur, min_duration, duration_cap, plateau)
+    u = dt / max(dur, min_duration)
     u = min(max(u, -clamp), clamp)
     # Horner, vectorised over channels: acc = A_k(u).
     for c in range(n_channels):

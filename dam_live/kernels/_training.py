@@ -26,7 +26,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ._shared import _animeme_time, _dominance, _plateau_tau, _window_weight
+from ._shared import _dominance, _plateau_tau, _window_weight
 
 
 @njit(cache=True)
@@ -177,8 +177,7 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                         if abs(tau) <= truncation * span:
                             d = weight[k, g] * ((_dominance(tau, span, power[k]) - cut[k]) * scale[k] * win)
                             dom[na] = d
-                            uu[na] = min(max(_animeme_time(dt, dur[j], min_duration, duration_cap, plateau)[0],
-                                             -clamp), clamp)
+                            uu[na] = min(max(dt / max(dur[j], min_duration), -clamp), clamp)
                             kk[na] = k
                             total += d
                             na += 1
@@ -293,7 +292,8 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                     before_side[na, c] = before
                     any_inside = any_inside or e > 0.0
                 if any_inside:
-                    u, rate = _animeme_time(dt, dur[j], min_duration, duration_cap, plateau)
+                    unit = max(dur[j], min_duration)
+                    u = dt / unit
                     held = u < -clamp or u > clamp
                     if held:
                         u = -clamp if u < 0.0 else clamp
@@ -305,7 +305,7 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                                 a_slope = a_slope * u + a_val
                                 a_val = a_val * u + coef[k, m, c]
                             amp[na, c] = a_val
-                            slope[na, c] = 0.0 if held else a_slope * rate
+                            slope[na, c] = 0.0 if held else a_slope / unit
                     else:
                         for c in range(n_channels):
                             amp[na, c] = coef[k, n_coef - 1, c]
