@@ -24,9 +24,9 @@ re-fitted on the training part with the model's settings (unless the model
 was trained on exactly that part, as 'dam-live train --holdout 0.2' does),
 and all are scored on the rest. Streaming DAM gets each phoneme --lookahead seconds before it
 starts, as a live source would (the dam_stream row, 0.1 s: the live default of
-serve and say); it is also scored at 0.1, 0.2 and 0.3 s (dam_stream_at). Fitting the baselines takes about half an
-hour on the full GRID set (Cohen-Massaro's 30 channel searches); --baselines
-FILE keeps them for the next run.
+serve and say); it is also scored at 0.1, 0.2 and 0.3 s (dam_stream_at). Fitting the baselines takes a few
+minutes on the full GRID set (Cohen-Massaro's 30 channel searches, two at a
+time); --baselines FILE keeps them for the next run.
 
 examples:
   dam-live eval --train ../shared/data/grid-s1
@@ -70,7 +70,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--baselines", metavar="FILE.npz",
         help="reuse the baselines fitted into FILE by an earlier run on the same training utterances "
-        "and channels, else fit them and save them there (Cohen-Massaro takes about half an hour "
+        "and channels, else fit them and save them there (Cohen-Massaro takes a few minutes "
         "on the full GRID set)",
     )
     parser.add_argument("--limit", type=int, metavar="N", help="load only the first N utterances of each set")
