@@ -110,12 +110,7 @@ def probe_media(
         *(["-count_frames"] if count_frames else []),
         "-show_streams", "-show_format", "-of", "json", str(path),
     ]  # fmt: skip
-    try:
-        result = subprocess.run(
-            command, capture_output=True, text=True, encoding="utf-8", errors="replace", timeout=timeout, check=False
-        )
-    except subprocess.TimeoutExpired:
-        raise DataError(f"{path}: ffprobe took longer than {timeout:g} s to read it") from None
+    result = _run(command, timeout, DataError(f"{path}: ffprobe took longer than {timeout:g} s to read it"))
     if result.returncode != 0:
         message = result.stderr.strip().splitlines()[-1:] or ["unknown error"]
         raise DataError(f"{path}: ffprobe cannot read it: {message[0]}")
@@ -126,6 +121,16 @@ def probe_media(
     if not isinstance(data, dict):
         raise DataError(f"{path}: ffprobe gave no readable description")
     return data
+
+
+def _run(command: list[str], timeout: float, on_timeout: DamLiveError) -> subprocess.CompletedProcess:
+    """Run a media tool, its output as text; *on_timeout* is raised if it takes longer than *timeout* s."""
+    try:
+        return subprocess.run(
+            command, capture_output=True, text=True, encoding="utf-8", errors="replace", timeout=timeout, check=False
+        )
+    except subprocess.TimeoutExpired:
+        raise on_timeout from None
 
 
 def parse_rate(text: object) -> float | None:
@@ -234,12 +239,7 @@ def audio_to_wav(
         require_tool("ffmpeg", tool_error=tool_error), "-v", "error", "-nostdin", "-y", "-i", str(path),
         "-map", "0:a:0", *filters, "-ac", "1", "-ar", str(int(sample_rate)), "-c:a", "pcm_s16le", str(out),
     ]  # fmt: skip
-    try:
-        result = subprocess.run(
-            command, capture_output=True, text=True, encoding="utf-8", errors="replace", timeout=timeout, check=False
-        )
-    except subprocess.TimeoutExpired:
-        raise tool_error(f"ffmpeg took longer than {timeout:g} s to extract the audio of {path}") from None
+    result = _run(command, timeout, tool_error(f"ffmpeg took longer than {timeout:g} s to extract the audio of {path}"))
     if result.returncode != 0:
         raise tool_error(f"ffmpeg could not extract the audio of {path}: {result.stderr.strip()[-300:]}")
     return out

@@ -457,16 +457,19 @@ class _Problem:
         self.penalty[0] = 0.0  # the rest pose is not penalised
         self.frozen = np.zeros(self.penalty.size, bool)
         if s["silence_at_rest"]:
-            silence = int(cls[packed.phoneme == _PHONEME_INDEX["sil"]][0]) if np.any(
-                packed.phoneme == _PHONEME_INDEX["sil"]) else None
-            if silence is None:
+            silent = np.flatnonzero(packed.phoneme == _PHONEME_INDEX["sil"])
+            if silent.size == 0:
                 raise TrainingError("silence_at_rest needs silence (sil) segments in the data")
+            silence = int(cls[silent[0]])
             # Its animeme's columns are dropped from the animeme step: their coefficients stay 0.
             self.frozen[1 + silence * (self.M + 1) : 1 + (silence + 1) * (self.M + 1)] = True
-        # The mean recorded pose of each class's frames (classes with none: the mean of all).
-        self.static = None
+        # The pose prior as pseudo-observations (rows over rest + coefficients, and their
+        # targets), and its normal-equation terms, made once for every animeme step.
+        self.prior = None
         if s["pose_prior"] > 0:
-            self.static = _class_poses(packed, self.cls, n_classes)
+            rows, poses = _pose_prior_rows(self.K, self.M, _class_poses(packed, self.cls, n_classes))
+            lam = float(s["pose_prior"])
+            self.prior = (rows, poses, lam * rows.T @ rows, lam * rows.T @ poses)
         self.fixed_rest = None
         if s["fix_rest"]:
             # In the normalised form the rest pose only shows where every
@@ -497,18 +500,9 @@ class _Problem:
             system = gram[g] + np.diag(self.penalty)
             columns = slice(None) if gram.shape[0] == 1 else slice(g, g + 1)
             target = rhs[:, columns].copy()
-            if self.static is not None:
-                # lambda_p sum_k sum_u (r + A_k(u) - s_k)^2 at the animeme's start, centre and end
-                # (pseudo-observations: rows of ones for r and u**m for class k's columns).
-                lam = float(self.s["pose_prior"])
-                poses = self.static[:, columns]  # (K, c)
-                for u in _PRIOR_POINTS:
-                    powers = u ** np.arange(self.M + 1)
-                    for k in range(self.K):
-                        idx = np.concatenate([[0], 1 + k * (self.M + 1) + np.arange(self.M + 1)])
-                        row = np.concatenate([[1.0], powers])
-                        system[np.ix_(idx, idx)] += lam * np.outer(row, row)
-                        target[idx] += lam * np.outer(row, poses[k])
+            if self.prior is not None:
+                system += self.prior[2]
+                target += self.prior[3][:, columns]
             # Classes no frame reaches have empty rows: the ridge (or this floor) keeps them at 0.
             empty = np.diag(system) == 0.0
             system[empty, empty] = 1.0
@@ -550,15 +544,30 @@ class _Problem:
     def ridge_term(self, coef: np.ndarray, rest: np.ndarray | None = None) -> float:
         """The penalties of the objective at the animemes (the ridge, and the pose prior with *rest*)."""
         term = float(self.s["ridge"]) * float(np.sum(coef * coef))
-        if self.static is not None and rest is not None:
-            for u in _PRIOR_POINTS:
-                pose = rest + np.einsum("kmc,m->kc", coef, u ** np.arange(self.M + 1))
-                term += float(self.s["pose_prior"]) * float(np.sum((pose - self.static) ** 2))
+        if self.prior is not None and rest is not None:
+            rows, poses, _, _ = self.prior
+            residual = rows @ np.vstack([rest[None, :], coef.reshape(-1, coef.shape[2])]) - poses
+            term += float(self.s["pose_prior"]) * float(np.sum(residual * residual))
         return term
 
 
 #: Normalised times at which the pose prior holds an animeme near its class's recorded pose.
 _PRIOR_POINTS = (-0.5, 0.0, 0.5)
+
+
+def _pose_prior_rows(K: int, M: int, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pose prior's pseudo-observations: one row per class and point u of
+    :data:`_PRIOR_POINTS` over (rest, coefficients), reading rest + A_k(u),
+    and its target, the class's recorded pose [shape=(3 K, 1 + K (M+1)), (3 K, C)]."""
+    rows = np.zeros((len(_PRIOR_POINTS) * K, 1 + K * (M + 1)))
+    targets = np.empty((rows.shape[0], poses.shape[1]))
+    for i, u in enumerate(_PRIOR_POINTS):
+        for k in range(K):
+            r = i * K + k
+            rows[r, 0] = 1.0
+            rows[r, 1 + k * (M + 1) : 1 + (k + 1) * (M + 1)] = u ** np.arange(M + 1)
+            targets[r] = poses[k]
+    return rows, targets
 
 
 def _class_poses(packed: Packed, cls: np.ndarray, n_classes: int) -> np.ndarray:
@@ -592,9 +601,12 @@ class _Spans:
     offsets (units of 0.1 s), shape exponents, the lead (units of 0.1 s).
     What is not fitted comes from a base :class:`Dominance`."""
 
-    def __init__(self, K: int, C: int, s: Mapping[str, Any], base: Dominance) -> None:
+    def __init__(self, K: int, C: int, s: Mapping[str, Any], base: Dominance, *, keep_power: bool = False) -> None:
         self.K, self.C = K, C
         self.base = base
+        # Save the base's shape exponent in the model (a start's, or an explicit one) rather
+        # than leaving it to the model's ``dominance`` field.
+        self.keep_power = keep_power
         self.shape = (K, C) if s["per_channel_spans"] else (K,)
         self.size = int(np.prod(self.shape))
         self.separate = bool(s["separate_spans"])
@@ -681,20 +693,41 @@ class _Spans:
         return np.clip(np.concatenate(parts), *_limits(self))
 
     def model_fields(self, x: np.ndarray, digits: int | None) -> dict[str, Any]:
-        """The model's dominance fields at *x* (sigma, sigma_after, weight, offset, power), rounded."""
-        parts = self._parts(x)
+        """The model's dominance fields at *x*, rounded: sigma, sigma_after,
+        weight and offset (fitted, or the base's when they are not plain), power
+        (fitted, the base's when kept, else None: the model's dominance shape)."""
+        parts, base = self._parts(x), self.base
         fields: dict[str, Any] = {
             "sigma": round_significant(np.exp(parts["before"]).reshape(self.shape), digits),
             "sigma_after": (round_significant(np.exp(parts["after"]).reshape(self.shape), digits)
                             if self.separate else None),
+            "weight": None,
+            "offset": None,
+            "power": None,
         }  # fmt: skip
         if self.weight_shape:
             fields["weight"] = round_significant(np.exp(parts["weight"]).reshape(self.weight_shape), digits)
+        elif np.any(base.weight != 1.0):
+            fields["weight"] = round_significant(base.weight, digits)  # the start's weights, held
         if self.offset_shape:
             fields["offset"] = round_significant(parts["offset"].reshape(self.offset_shape) * _LEAD_UNIT, digits)
+        elif np.any(base.offset != 0.0):
+            fields["offset"] = round_significant(base.offset, digits)
         if self.learn_power:
             fields["power"] = round_significant(parts["power"], digits)
+        elif self.keep_power:
+            fields["power"] = float(base.power[0]) if np.all(base.power == base.power[0]) else base.power.copy()
         return fields
+
+    def dominance_of(self, fields: Mapping[str, Any], lead: float) -> Dominance:
+        """The full dominance of :meth:`model_fields` (what the saved model evaluates)."""
+        before = self._full(np.asarray(fields["sigma"], np.float64))
+        after = before if fields["sigma_after"] is None else self._full(np.asarray(fields["sigma_after"], np.float64))
+        weight = self.base.weight if fields["weight"] is None else self._full(np.asarray(fields["weight"], np.float64))
+        offset = self.base.offset if fields["offset"] is None else self._full(np.asarray(fields["offset"], np.float64))
+        power = self.base.power if fields["power"] is None else np.array(
+            np.broadcast_to(np.asarray(fields["power"], np.float64), (self.K,)))
+        return Dominance(before, after, weight, offset, power, float(lead))
 
 
 def _base_dominance(K: int, C: int, s: Mapping[str, Any]) -> Dominance:
@@ -988,7 +1021,7 @@ def fit_dam(
     started_from = None
     if start is not None:
         base, started_from = _start_dominance(start, classes, chosen, s, packed, table, base)
-    spans = _Spans(problem.K, problem.C, s, base)
+    spans = _Spans(problem.K, problem.C, s, base, keep_power=s["power"] is not None or start is not None)
 
     fit = _fit_projected if s["method"] == "projected" else _fit_alternating
     x = spans.pack(base)
@@ -1041,36 +1074,14 @@ def fit_dam(
     # Finish with an exact animeme step for the final dominances as saved (rounded), then round.
     digits = s["significant_digits"]
     dominance_fields = spans.model_fields(x, digits)
-    d = spans.unpack(x)
-    rounded = Dominance(
-        spans._full(dominance_fields["sigma"]),
-        spans._full(dominance_fields["sigma"] if dominance_fields["sigma_after"] is None
-                    else dominance_fields["sigma_after"]),
-        spans._full(dominance_fields["weight"]) if "weight" in dominance_fields else d.weight,
-        spans._full(dominance_fields["offset"]) if "offset" in dominance_fields else d.offset,
-        np.asarray(dominance_fields.get("power", d.power), np.float64),
-        float(round_significant(np.array(d.lead), digits)),
-    )  # fmt: skip
-    if "weight" not in dominance_fields and start is not None and spans.weight_shape is None:
-        dominance_fields["weight"] = round_significant(base.weight, digits)  # the start's weights, held
-    if "offset" not in dominance_fields and np.any(base.offset != 0.0):
-        dominance_fields["offset"] = round_significant(base.offset, digits)
+    rounded = spans.dominance_of(dominance_fields, float(round_significant(np.array(spans.unpack(x).lead), digits)))
     coef, rest = problem.animeme_step(rounded)
-    power_field = dominance_fields.pop("power", None)
-    if power_field is None and s["power"] is not None:
-        power_field = float(s["power"])
-    if power_field is None and start is not None and spans.learn_power is False:
-        power_field = float(base.power[0]) if np.all(base.power == base.power[0]) else base.power
     model_fields = dict(
         coefficients=round_significant(coef, digits),
         rest_pose=round_significant(rest, digits),
         lead=rounded.lead,
-        power=power_field,
         **dominance_fields,
     )
-    if model_fields["power"] is not None:
-        model_fields["power"] = (float(model_fields["power"]) if np.ndim(model_fields["power"]) == 0
-                                 else np.asarray(model_fields["power"]))  # fmt: skip
     seconds = time.perf_counter() - started
 
     recorded = {k: (list(v) if isinstance(v, tuple) else v) for k, v in s.items()}
