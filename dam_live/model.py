@@ -21,6 +21,7 @@ A model file is JSON, human-readable and versioned. Format version 1::
       "anticipation_limit": absent | L,                   # no influence before start - L, s (optional)
       "min_duration": absent | d_min,                     # floor of the duration in u and spans, s (optional)
       "plateau": absent | P,                              # long phonemes hold their dominance's peak, s (optional)
+      "silence_hold": absent | S,                         # silences play half their animeme next to speech, s (optional)
       "output_form": "sum" | "normalised",
       "truncation": 3.0,                                  # K_trunc, in spans
       "duration_cap": 0.3,                                # seconds
@@ -89,6 +90,20 @@ seconds): a long vowel or a long silence holds the mouth through its middle
 instead of leaving a stretch where only the tails of far dominances
 compete.
 
+A class named ``sil_lead`` (:data:`LEAD_SILENCE`, optional) is the
+*leading* silence: a silence before any speech of an utterance (from the
+start of the events, or of a stream, or after an interrupt or reset). A
+silence after speech (a pause, the end) is ``sil``. Without the class, a
+leading silence is ``sil`` as before.
+
+With ``silence_hold`` S a silence after speech plays the first half of its
+animeme (u from -1/2 to 0) over the S seconds after its start and holds
+A(0) after (the lips settle after speech, then rest), and a leading
+silence holds A(0) until S seconds before its end and plays its second
+half over them (the breath before speech). Whatever a silence's length,
+its gestures stay next to speech and a long silence rests, instead of the
+data's silence gestures being stretched over it.
+
 With ``hold_ends`` the animeme is evaluated at u clamped to [-1/2, 1/2]
 (``true``) or to [-h, h] (a number h): it holds its end values outside its
 phoneme, or just past it, instead of extrapolating the polynomial into the
@@ -122,6 +137,10 @@ import numpy as np
 from .errors import ModelError, PhonemeError
 from .phonemes import PHONEMES, SILENCE, VOWELS, canonical, phoneme_to_oculus
 
+#: The class of a silence before any speech of an utterance (optional in a
+#: model; not a phoneme: events say ``sil``, the evaluator picks the class).
+LEAD_SILENCE = "sil_lead"
+
 __all__ = [
     "FORMAT_NAME",
     "FORMAT_VERSION",
@@ -129,6 +148,7 @@ __all__ = [
     "DOMINANCE_SHAPES",
     "POWER_BOUNDS",
     "MAX_OFFSET",
+    "LEAD_SILENCE",
     "DEFAULT_MEAN_DURATION",
     "DamModel",
     "KernelArgs",
@@ -183,6 +203,7 @@ class KernelArgs(NamedTuple):
     min_duration: float  # seconds: u = (t - mu) / max(dur, min_duration)
     duration_cap: float  # seconds
     plateau: float  # seconds of a long phoneme's extra length held at the peak (0: none)
+    hold: np.ndarray  # [shape=(K,)], seconds: a class plays its animeme's first half over this, then A(0) (0: none)
     rest: np.ndarray  # [shape=(C,)]
 
 
@@ -221,6 +242,10 @@ class DamModel:
     min_duration : float, seconds, floor of the duration in u and the spans (default 0: none)
     plateau : float, seconds, the most of a long phoneme's extra length held at
         its dominance's peak (default 0: none)
+    silence_hold : float, seconds next to speech over which a silence plays
+        half its animeme (after speech: the first half, then A(0); a leading
+        silence: A(0), then the second half); default 0: normalised time, as
+        every class; needs the silence class
     output_form : {"sum", "normalised"}
     truncation : float, spans beyond which an instance is ignored
     duration_cap : float, seconds, cap on the duration used for spans
@@ -254,6 +279,7 @@ class DamModel:
     anticipation_limit: float | None = None
     min_duration: float = 0.0
     plateau: float = 0.0
+    silence_hold: float = 0.0
     fallbacks: Mapping[str, str] = field(default_factory=dict)
     mean_durations: Mapping[str, float] = field(default_factory=dict)
     metadata: Mapping[str, Any] = field(default_factory=dict)
@@ -301,6 +327,25 @@ class DamModel:
             p = 1.0 if self.dominance == "exponential" else 2.0
             return np.full(self.n_classes, p)
         return np.array(np.broadcast_to(self.power, (self.n_classes,)), np.float64)
+
+    def hold_array(self) -> np.ndarray:
+        """Per class, the kernels' hold [shape=(K,)], float64: ``silence_hold``
+        S for the silence class (its first half over S s after its start),
+        -S for the leading silence (its second half over S s before its
+        end), 0 elsewhere (normalised time)."""
+        holds = np.zeros(self.n_classes)
+        if self.silence_hold > 0.0:
+            holds[self.classes.index(SILENCE)] = self.silence_hold
+            if LEAD_SILENCE in self.classes:
+                holds[self.classes.index(LEAD_SILENCE)] = -self.silence_hold
+        return holds
+
+    @property
+    def lead_class(self) -> int:
+        """Class index of a leading silence: ``sil_lead`` when the model has it, else ``sil``'s."""
+        if LEAD_SILENCE in self.classes:
+            return self.classes.index(LEAD_SILENCE)
+        return self.class_of(SILENCE)
 
     @property
     def clamp(self) -> float:
@@ -396,6 +441,7 @@ class DamModel:
             min_duration=float(self.min_duration),
             duration_cap=float(self.duration_cap),
             plateau=float(self.plateau),
+            hold=self.hold_array(),
             rest=np.array(self.rest_pose, dtype=np.float64),
         )
         object.__setattr__(self, "_kernel_args", args)  # frozen dataclass
@@ -443,6 +489,7 @@ class DamModel:
             **({} if self.anticipation_limit is None else {"anticipation_limit": self.anticipation_limit}),
             **({} if self.min_duration == 0.0 else {"min_duration": self.min_duration}),
             **({} if self.plateau == 0.0 else {"plateau": self.plateau}),
+            **({} if self.silence_hold == 0.0 else {"silence_hold": self.silence_hold}),
             "output_form": self.output_form,
             "truncation": self.truncation,
             "duration_cap": self.duration_cap,
@@ -538,11 +585,13 @@ def _validate(model: DamModel) -> None:
     if isinstance(classes, str) or not isinstance(classes, Sequence) or not classes:
         raise ModelError("classes: expected a non-empty list of phonemes")
     try:
-        canon = tuple(canonical(k) for k in classes)
+        canon = tuple(k if k == LEAD_SILENCE else canonical(k) for k in classes)
     except PhonemeError as error:
         raise ModelError(f"classes: {error}") from None
     if len(set(canon)) != len(canon):
         raise ModelError("classes: phoneme classes must be unique")
+    if LEAD_SILENCE in canon and SILENCE not in canon:
+        raise ModelError(f"classes: {LEAD_SILENCE!r} (the leading silence) needs the {SILENCE!r} class too")
     put("classes", canon)
     K = len(canon)
 
@@ -593,6 +642,12 @@ def _validate(model: DamModel) -> None:
     if isinstance(plateau, bool) or not isinstance(plateau, (int, float)) or not (math.isfinite(plateau) and 0 <= plateau <= 10):
         raise ModelError(f"plateau: expected seconds in [0, 10], got {plateau!r}")
     put("plateau", float(plateau))
+    hold = model.silence_hold
+    if isinstance(hold, bool) or not isinstance(hold, (int, float)) or not (math.isfinite(hold) and 0 <= hold <= 10):
+        raise ModelError(f"silence_hold: expected seconds in [0, 10], got {hold!r}")
+    if hold > 0 and SILENCE not in model.classes:
+        raise ModelError(f"silence_hold: the model has no {SILENCE!r} class to apply it to")
+    put("silence_hold", float(hold))
     if model.weight is not None:
         weight = _array("weight", model.weight, positive=True)
         if weight.shape not in ((K,), (K, C)):
@@ -669,7 +724,7 @@ def default_fallbacks(classes: Sequence[str]) -> dict[str, str]:
     JH, NG -> N, ...), a missing vowel the nearest listed vowel by viseme or
     else AH, and anything else silence.
     """
-    present = [canonical(k) for k in classes]
+    present = [canonical(k) for k in classes if k != LEAD_SILENCE]
     result: dict[str, str] = {}
     for phoneme in PHONEMES:
         if phoneme in present:

@@ -26,6 +26,22 @@ def fade_weight(t: np.ndarray, fade_start: np.ndarray, fade_length: float) -> np
     return 1.0 - x * x * (3.0 - 2.0 * x)
 
 
+def animeme_time(model: DamModel, dt: np.ndarray, dur: np.ndarray, cls: np.ndarray) -> np.ndarray:
+    """The animeme's unclamped normalised time at ``dt = t - mu`` [shape=(T, N)]
+    of instances of durations *dur* and classes *cls* [shape=(N,)]:
+    ``dt / max(dur, min_duration)``, or, for a class with a hold S
+    (``silence_hold``), ``(t - start) / (2 S) - 1/2`` up to 0, then 0
+    (S > 0), or 0, then ``1/2 - (end - t) / (2 |S|)`` from |S| before the end (S < 0)."""
+    u = dt / np.maximum(dur, model.min_duration)[None, :]
+    hold = model.hold_array()[cls][None, :]
+    since = dt + 0.5 * dur[None, :]
+    until = 0.5 * dur[None, :] - dt
+    with np.errstate(divide="ignore", invalid="ignore"):
+        settle = np.minimum(since / (2.0 * hold) - 0.5, 0.0)
+        prepare = np.maximum(0.5 - until / (2.0 * np.abs(hold)), 0.0)
+    return np.where(hold > 0, settle, np.where(hold < 0, prepare, u))
+
+
 def evaluate_reference(
     model: DamModel, instances: Instances, times: np.ndarray, *, fade_length: float = 0.0
 ) -> np.ndarray:
@@ -70,12 +86,13 @@ def evaluate_reference(
         opens = instances.mu + model.lead - 0.5 * instances.dur - limit  # window opens L before the start
         x = np.clip((t - opens[None, :, None]) / limit, 0.0, 1.0)
         dominance = dominance * (x * x * (3.0 - 2.0 * x))
-    u = np.clip(dt / np.maximum(instances.dur, model.min_duration)[None, :, None], -model.clamp, model.clamp)
+    u = np.clip(animeme_time(model, dt[..., 0], instances.dur, cls)[..., None], -model.clamp, model.clamp)
     coefficients = model.coefficients[cls]  # (N, M+1, C)
     powers = u[..., None] ** np.arange(model.order + 1)  # (T, N, 1, M+1)
     animeme = np.einsum("tnxm,nmc->tnc", powers, coefficients)
     fade = fade_weight(t, instances.fade[None, :, None], fade_length)
-    numerator = (fade * dominance * animeme).sum(axis=1)
     if model.output_form == "normalised":
-        return model.rest_pose + numerator / (model.epsilon + dominance.sum(axis=1))
-    return model.rest_pose + numerator
+        # faded out of the denominator too, so a faded stream is rest + fade * mix
+        numerator = (fade * fade * dominance * animeme).sum(axis=1)
+        return model.rest_pose + numerator / (model.epsilon + (fade * dominance).sum(axis=1))
+    return model.rest_pose + (fade * dominance * animeme).sum(axis=1)

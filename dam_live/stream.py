@@ -167,6 +167,7 @@ class StreamingEvaluator:
         self._last_end: float | None = None
         self._known_until = -math.inf
         self._fill_gap = False
+        self._spoken = False  # a silence is leading until the utterance's first speech
         self._horizon = -math.inf
         self._latest = -math.inf
         self._fade_until = math.inf
@@ -309,6 +310,7 @@ class StreamingEvaluator:
         np.minimum(slots.fade[:n], t, out=slots.fade[:n])
         self._last_end = t
         self._fill_gap = False
+        self._spoken = False
         self._known_until = max(self._known_until, t)
         end = t + self.fade_length
         self._fade_until = end if math.isinf(self._fade_until) else max(self._fade_until, end)
@@ -426,7 +428,11 @@ class StreamingEvaluator:
                 array[i + 1 : n + 1] = array[i:n].copy()
             if self._open >= i:
                 self._open += 1
-        s.cls[i] = self.model.class_of(phoneme)
+        if phoneme == SILENCE and not self._spoken:
+            s.cls[i] = self.model.lead_class  # a silence before any speech of this utterance
+        else:
+            s.cls[i] = self.model.class_of(phoneme)
+            self._spoken = self._spoken or phoneme != SILENCE
         s.fade[i] = math.inf
         self._set(i, start, end)
         s.count[0] = n + 1

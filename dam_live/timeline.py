@@ -102,13 +102,21 @@ def resolve_segments(
 
 
 def instances_from_segments(model: DamModel, segments: Sequence[tuple[str, float, float]]) -> Instances:
-    """Instance arrays for resolved (phoneme, start, end) segments."""
+    """Instance arrays for resolved (phoneme, start, end) segments.
+
+    Silences before the first speech segment take the model's leading
+    silence class (:attr:`DamModel.lead_class`)."""
     n = len(segments)
     cls = np.empty(n, np.int32)
     start = np.empty(n)
     end = np.empty(n)
+    spoken = False
     for i, (phoneme, s, e) in enumerate(segments):
-        cls[i] = model.class_of(phoneme)
+        if phoneme == SILENCE and not spoken:
+            cls[i] = model.lead_class
+        else:
+            cls[i] = model.class_of(phoneme)
+            spoken = spoken or phoneme != SILENCE
         start[i], end[i] = s, e
     dur = end - start
     mu = 0.5 * (start + end) - model.lead

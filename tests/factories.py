@@ -6,7 +6,7 @@ import numpy as np
 
 from dam_live.events import PhonemeEvent
 from dam_live.io.capture import Utterance
-from dam_live.model import DamModel, default_fallbacks
+from dam_live.model import LEAD_SILENCE, DamModel, default_fallbacks
 from dam_live.phonemes import PHONEMES
 
 #: The classes of the small models of the training tests: silence, an open
@@ -35,6 +35,8 @@ def random_model(
     anticipation_limit: float | None = None,
     min_duration: float = 0.0,
     plateau: float = 0.0,
+    silence_hold: float = 0.0,
+    lead_silence: bool = False,
 ) -> DamModel:
     """A random valid model; *weighted* adds dominance weights of the spans' shape.
 
@@ -45,6 +47,9 @@ def random_model(
     *hold_ends* True or a clamp.
     """
     classes = ["sil", *rng.choice(PHONEMES[1:], size=n_classes - 1, replace=False).tolist()]
+    if lead_silence:  # the leading silence's class, after the phonemes'
+        classes.append(LEAD_SILENCE)
+        n_classes += 1
     shape = (n_classes, n_channels) if per_channel else (n_classes,)
     model = DamModel(
         channels=tuple(f"ch{c}" for c in range(n_channels)),
@@ -87,6 +92,8 @@ def random_model(
         model = model.replace(min_duration=min_duration)
     if plateau:
         model = model.replace(plateau=plateau)
+    if silence_hold:
+        model = model.replace(silence_hold=silence_hold)
     return model
 
 

@@ -37,6 +37,9 @@ CASES = [
     dict(output_form="sum", per_channel=True, power="class", anticipation_limit=0.05),
     dict(output_form="normalised", offsets=True, taper=True, anticipation_limit=0.1, min_duration=0.06),
     dict(output_form="normalised", per_channel=True, offsets=True, taper=True, plateau=1.0, duration_exponent=0.0),
+    dict(output_form="normalised", power=1.0, taper=True, hold_ends=True, min_duration=0.06, silence_hold=0.3),
+    dict(output_form="sum", per_channel=True, offsets=True, silence_hold=0.1, plateau=1.0, min_duration=0.06),
+    dict(output_form="normalised", per_channel=True, weighted=True, taper=True, silence_hold=0.3, lead_silence=True),
 ]
 
 

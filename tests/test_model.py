@@ -41,7 +41,7 @@ def test_dominance_weights_round_trip_and_default_to_ones(tmp_path, rng):
 def test_general_dominance_fields_round_trip_and_stay_absent_when_unused(tmp_path, rng):
     model = random_model(rng, output_form="normalised", per_channel=True, asymmetric=True, weighted=True,
                          offsets=True, power="class", taper=True, duration_exponent=0.5, hold_ends=1.5,
-                         anticipation_limit=0.1, min_duration=0.04, plateau=2.0)
+                         anticipation_limit=0.1, min_duration=0.04, plateau=2.0, silence_hold=0.6)
     path = tmp_path / "general.json"
     model.save(path)
     loaded = load_model(path)
@@ -51,7 +51,7 @@ def test_general_dominance_fields_round_trip_and_stay_absent_when_unused(tmp_pat
     assert (loaded.taper, loaded.duration_exponent, loaded.hold_ends, loaded.clamp) == (True, 0.5, 1.5, 1.5)
     plain = random_model(rng)
     absent = {"offset", "power", "taper", "duration_exponent", "hold_ends", "dominance", "anticipation_limit",
-              "min_duration", "plateau"}
+              "min_duration", "plateau", "silence_hold"}
     assert not absent & set(plain.to_dict())  # files without them stay readable by older versions
     assert np.array_equal(plain.power_array(), np.full(plain.n_classes, 2.0)) and plain.clamp == np.inf
     assert np.array_equal(random_model(rng, dominance="exponential").power_array(), np.ones(plain.n_classes))
@@ -81,6 +81,11 @@ def test_default_model_is_embedded_and_complete():
     table = model.phoneme_class_table()
     assert table.shape == (len(PHONEMES),) and table.min() >= 0
     assert model.metadata, "the default model must say where it comes from"
+
+
+def _unused(d):
+    """A canonical phoneme that is not one of the file's classes."""
+    return next(p for p in PHONEMES if p not in d["classes"])
 
 
 def _bad(tmp_path, mutate):
@@ -123,6 +128,9 @@ def _bad(tmp_path, mutate):
         (lambda d: d.update(anticipation_limit=0.0), "anticipation_limit"),
         (lambda d: d.update(min_duration=5.0), "min_duration"),
         (lambda d: d.update(plateau=-1.0), "plateau"),
+        (lambda d: d.update(silence_hold=float("nan")), "silence_hold"),
+        (lambda d: d.update(silence_hold=0.5, classes=[_unused(d), *d["classes"][1:]]), "silence_hold"),  # no sil
+        (lambda d: d.update(classes=["sil_lead", *d["classes"][1:]]), "classes"),  # the leading silence needs sil
         (lambda d: d.update(colour="red"), "colour"),
         (lambda d: d["coefficients"][0][0].__setitem__(0, None), "coefficients"),
     ],
@@ -178,3 +186,15 @@ def test_loading_a_model_and_its_kernel_args_imports_no_numba():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "False"
+
+
+def test_the_leading_silence_class_and_the_silence_holds(rng):
+    model = random_model(rng, lead_silence=True, silence_hold=0.25)
+    lead = model.classes.index("sil_lead")
+    assert model.lead_class == lead and model.class_of("sil") == model.classes.index("sil")
+    holds = model.hold_array()
+    assert holds[model.classes.index("sil")] == 0.25 and holds[lead] == -0.25
+    assert np.count_nonzero(holds) == 2
+    assert "sil_lead" not in model.fallbacks.values()  # no phoneme falls back to it
+    plain = random_model(rng)
+    assert plain.lead_class == plain.class_of("sil") and not plain.hold_array().any()

@@ -32,7 +32,8 @@ def test_streamed_frames_equal_offline_behind_watermark(seed, form, onset_only, 
                              lead=float(rng.uniform(-0.05, 0.05)), offsets=True, power="class",
                              taper=bool(rng.integers(2)), duration_exponent=float(rng.choice([0.0, 0.5, 1.0])),
                              anticipation_limit=float(rng.choice([0.05, 0.1, 0.3])) if rng.integers(2) else None,
-                             min_duration=float(rng.choice([0.0, 0.05])), plateau=float(rng.choice([0.0, 1.0])))
+                             min_duration=float(rng.choice([0.0, 0.05])), plateau=float(rng.choice([0.0, 1.0])),
+                             silence_hold=float(rng.choice([0.0, 0.5])), lead_silence=bool(rng.integers(2)))
     events = random_events(rng, int(rng.integers(1, 40)), onset_only=onset_only)
     times = frame_times(events[-1].start + 1.0, fps)
     stream = StreamingEvaluator(model)
@@ -113,6 +114,26 @@ def test_rest_pose_before_anything_and_after_interrupt(rng):
     # a new utterance after the interrupt plays normally
     stream.push(E("AA", 2.0, 2.3))
     assert np.any(stream.frame(2.15) != model.rest_pose)
+
+
+def test_new_speech_after_an_interrupt_does_not_jump_when_the_fade_ends(rng):
+    # The normalised form fades an instance out of its denominator too (with
+    # the fade, its numerator with the fade squared): dropping the faded
+    # instances when the fade ends must not jump the shares of the speech
+    # that started after the interrupt.
+    model = random_model(rng, output_form="normalised", dominance="exponential", truncation=8.0, taper=True)
+    stream = StreamingEvaluator(model, fade_length=0.1)
+    stream.push_many([E("sil", 0.0, 0.3), E("AA", 0.3, 1.3)])
+    times = np.arange(0.0, 3.0, 0.005)
+    frames = [stream.frame(t) for t in times[times < 1.0]]
+    stream.interrupt(1.0)
+    stream.push_many([E("B", 1.02, 1.1), E("IY", 1.1, 1.6), E("sil", 1.6, 2.0)])
+    frames += [stream.frame(t) for t in times[times >= 1.0]]
+    offline = synthesize(model, [E("sil", 0.0, 0.3), E("AA", 0.3, 1.3)], times[times < 1.0])
+    np.testing.assert_allclose(np.array(frames[: len(offline)]), offline, atol=1e-12)
+    steps = np.abs(np.diff(np.array(frames), axis=0)).max(axis=1)
+    around_fade_end = (times[1:] > 1.09) & (times[1:] < 1.12)
+    assert steps[around_fade_end].max() <= 3 * np.median(steps[(times[1:] > 1.02) & (times[1:] < 1.3)]) + 1e-9
 
 
 def test_interrupt_fade_is_monotone_towards_rest_for_held_vowel(rng):
@@ -258,3 +279,18 @@ def test_a_lookahead_of_the_anticipation_limit_streams_the_offline_output_with_n
             frames.append(stream.frame(t))
         np.testing.assert_allclose(np.array(frames), synthesize(model, events, times), atol=1e-9)
         assert stream.stats["late"] == 0 and model.anticipation() <= limit
+
+
+def test_a_silence_is_leading_until_speech_and_again_after_an_interrupt(rng):
+    model = random_model(rng, output_form="normalised", lead_silence=True, silence_hold=0.2)
+    lead, silence = model.classes.index("sil_lead"), model.classes.index("sil")
+    stream = StreamingEvaluator(model)
+    stream.push_many([E("sil", 0.0, 0.4), E("AA", 0.4, 0.6), E("sil", 0.6, 1.0)])
+    assert stream._slots.cls[:3].tolist() == [lead, model.class_of("AA"), silence]
+    stream.interrupt(1.0)
+    stream.frame(1.5)  # the fade is over: the faded instances are gone
+    stream.push(E("sil", 1.5, 2.0))
+    assert stream._slots.cls[stream._slots.count[0] - 1] == lead
+    stream.reset()
+    stream.push(E("sil", 0.0, 0.3))
+    assert stream._slots.cls[0] == lead

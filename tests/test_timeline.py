@@ -44,3 +44,15 @@ def test_instances_use_lead_and_duration_cap(model):
     np.testing.assert_allclose(inst.dur, [2.0, 0.1])
     np.testing.assert_allclose(inst.dspan, [min(2.0, model.duration_cap), min(0.1, model.duration_cap)])
     assert inst.cls.dtype == np.int32 and np.all(np.isinf(inst.fade))
+
+
+def test_silences_before_the_first_speech_take_the_leading_silence_class():
+    model = random_model(np.random.default_rng(3), lead_silence=True)
+    lead, silence = model.classes.index("sil_lead"), model.classes.index("sil")
+    speech = next(k for k in model.classes if k not in ("sil", "sil_lead"))
+    events = [E("sil", 0.0, 0.5), E("sil", 0.5, 0.7), E(speech, 0.9, 1.0), E("sil", 1.0, 1.5), E(speech, 1.5, 1.6)]
+    instances = instances_from_events(model, events)
+    # the gap 0.7-0.9 is a silence before speech too; the pause after speech is sil
+    assert instances.cls.tolist() == [lead, lead, lead, model.class_of(speech), silence, model.class_of(speech)]
+    plain = random_model(np.random.default_rng(3))  # no sil_lead class: every silence is sil
+    assert set(instances_from_events(plain, events).cls.tolist()) == {plain.class_of("sil"), plain.class_of(speech)}

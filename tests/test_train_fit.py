@@ -279,6 +279,13 @@ def test_a_fit_from_cohen_massaro_ends_at_or_below_it(rng):
     # with polynomial animemes it does better than Cohen-Massaro's constant targets
     richer = fit_dam(data, channels=list(CHANNELS), start=cm, **{**settings, "order": 2, "hold_ends": 1.5})
     assert richer.train_rmse < math.sqrt(cm_loss / sum(u.values.size for u in data))
+    # the leading silence's own class starts with the silence's dominance (its own target is
+    # solved for): at the start it is Cohen-Massaro or better
+    lead = fit_dam(data, channels=list(CHANNELS), start=cm, **{**settings, "lead_silence": True})
+    assert lead.model.classes[-1] == "sil_lead"
+    assert lead.model.metadata["training"]["start_objective"] <= cm_loss * (1 + 1e-3)
+    lead_loss = sum(float(np.sum((synthesize(lead.model, u.events, u.times) - u.values) ** 2)) for u in data)
+    assert lead_loss <= cm_loss * (1 + 1e-6)
 
 
 def test_a_fit_for_a_lookahead_streams_exactly_its_offline_output(rng):
@@ -338,3 +345,21 @@ def test_silence_at_rest_holds_the_silence_animeme_at_zero(rng):
     fitted = _fit(utterances, true, fix_rest=True, silence_at_rest=True, max_rounds=2).model
     np.testing.assert_array_equal(fitted.coefficients[fitted.classes.index("sil")], 0.0)
     assert np.abs(fitted.coefficients[fitted.classes.index("AA")]).max() > 0
+
+
+def test_the_leading_silence_gets_its_own_class_and_holds(rng):
+    true = _true_model(rng, form="normalised")
+    utterances = _utterances(rng, true, n=6)
+    fitted = _fit(utterances, true, lead_silence=True, silence_hold=0.2, hold_ends=True, max_rounds=2).model
+    assert fitted.classes[-1] == "sil_lead" and fitted.silence_hold == 0.2
+    holds = fitted.hold_array()
+    assert holds[fitted.classes.index("sil")] == 0.2 and holds[-1] == -0.2
+    # the two silences learn different animemes (the data's leading silence is not the trailing one)
+    assert not np.allclose(fitted.coefficients[-1], fitted.coefficients[fitted.classes.index("sil")])
+    # the fit's saved model reproduces its recorded training error (classes assigned as the fit assigned them)
+    loss = sum(float(np.sum((synthesize(fitted, u.events, u.times) - u.values) ** 2)) for u in utterances)
+    size = sum(u.values.size for u in utterances)
+    assert math.sqrt(loss / size) == pytest.approx(fitted.metadata["training"]["train_rmse"], rel=1e-4, abs=1e-6)
+    speech_first = [Utterance(u.uid, u.events[1:], u.times, u.values, u.channels) for u in utterances]
+    with pytest.raises(TrainingError, match="lead_silence"):
+        _fit(speech_first, true, lead_silence=True)

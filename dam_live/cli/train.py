@@ -39,7 +39,7 @@ DEFAULTS = {
     "separate_spans": True, "per_channel_spans": False, "learn_lead": False,
     "learn_weights": False, "per_channel_weights": False, "hold_ends": False, "dominance": "gaussian",
     "fix_rest": False, "power": None, "learn_power": False, "offsets": None, "taper": False,
-    "duration_exponent": 1.0, "anticipation_limit": None, "min_duration": 0.0, "plateau": 0.0, "pose_prior": 0.0,
+    "duration_exponent": 1.0, "anticipation_limit": None, "min_duration": 0.0, "plateau": 0.0, "silence_hold": 0.0, "lead_silence": False, "pose_prior": 0.0,
     "silence_at_rest": False,
 }
 
@@ -129,6 +129,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--plateau", type=float, default=D["plateau"], metavar="SECONDS",
         help="a phoneme longer than the duration cap holds its dominance's peak over up to this many "
         "seconds of its extra length (long vowels and silences; default: 0, none)",
+    )
+    parser.add_argument(
+        "--silence-hold", type=float, default=D["silence_hold"], metavar="SECONDS",
+        help="a silence plays its animeme's first half (the lips settling after speech) over this many seconds "
+        "after its start and then holds its middle pose, so a long silence rests instead of stretching the "
+        "data's silence gestures over its length (default: 0, normalised time over the whole silence)",
+    )
+    parser.add_argument(
+        "--lead-silence", action="store_true",
+        help="a silence before an utterance's first speech gets its own class (sil_lead): the breath before "
+        "speech, not the lips settling after it (with --silence-hold it plays next to the speech that follows)",
     )
     parser.add_argument(
         "--sigma-bounds", type=float, nargs=2, metavar=("LOW", "HIGH"),
@@ -276,6 +287,8 @@ def run(args: argparse.Namespace) -> int:
         anticipation_limit=args.lookahead,
         min_duration=args.min_duration,
         plateau=args.plateau,
+        silence_hold=args.silence_hold,
+        lead_silence=args.lead_silence,
         fix_rest=args.fix_rest,
         silence_at_rest=args.silence_at_rest,
         lead=args.lead,

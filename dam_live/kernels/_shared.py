@@ -60,6 +60,32 @@ def _plateau_tau(tau, dur, duration_cap, plateau):
 
 
 @njit(cache=True, inline="always")
+def _animeme_time(dt, dur, min_duration, hold):
+    """The animeme's unclamped time u at dt = t - mu and du/dt.
+
+    ``u = dt / max(dur, min_duration)``, except for a class with a *hold*
+    (silences): with S > 0 its animeme plays its first half (u from -1/2
+    to 0) over the first S seconds after its start and holds A(0) after;
+    with S < 0 it holds A(0) until |S| seconds before its end and plays
+    its second half (u from 0 to 1/2) over them. Whatever the silence's
+    length, the gestures next to speech (the lips settling after it, the
+    breath before it) stay next to speech and a long silence rests.
+    """
+    if hold > 0.0:
+        since = dt + 0.5 * dur  # seconds since the start
+        if since < hold:
+            return 0.5 * since / hold - 0.5, 0.5 / hold
+        return 0.0, 0.0
+    if hold < 0.0:
+        until = 0.5 * dur - dt  # seconds until the end
+        if until < -hold:
+            return 0.5 + 0.5 * until / hold, -0.5 / hold
+        return 0.0, 0.0
+    unit = max(dur, min_duration)
+    return dt / unit, 1.0 / unit
+
+
+@njit(cache=True, inline="always")
 def _dominance(dt, span, power):
     """Unweighted dominance at dt from the centre, ``exp(-(|dt| / span)**p / p)``:
     the Gaussian (p = 2) and exponential (p = 1) exactly as they always were."""
@@ -71,15 +97,18 @@ def _dominance(dt, span, power):
 
 
 @njit(cache=True, inline="always")
-def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, offset, power, cut, scale,
-                truncation, shared_span, clamp, lead, window, min_duration, duration_cap, plateau, acc, numerator,
-                denominator):
+def _accumulate(t, k, mu, dur, dspan, g, normalised, coef, span_before, span_after, weight, offset, power, cut, scale,
+                truncation, shared_span, clamp, lead, window, min_duration, duration_cap, plateau, hold, acc,
+                numerator, denominator):
     """Add one instance's dominance-weighted animeme at time t.
 
     The dominance of channel c is ``weight * (shape - cut) * scale`` at
     ``tau = t - mu - offset`` (cut = 0 and scale = 1 without a taper),
     times the anticipation window (0 before ``start - window``); the
-    animeme is at ``u = (t - mu) / max(dur, min_duration)`` clamped to [-clamp, clamp].
+    interrupt fade g weighs the sum form's numerator, and the normalised
+    form's denominator by g and numerator by g**2, so a faded stream goes
+    to rest as ``rest + g * mix`` and leaves nothing when g reaches 0; the
+    animeme is at u (:func:`_animeme_time`) clamped to [-clamp, clamp].
     """
     win = _window_weight(t, mu, dur, lead, window)
     if win == 0.0:
@@ -94,7 +123,7 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
         span = (span_before[k, 0] if tau <= 0.0 else span_after[k, 0]) * dspan
         if abs(tau) > truncation * span:
             return
-    u = dt / max(dur, min_duration)
+    u = _animeme_time(dt, dur, min_duration, hold[k])[0]
     u = min(max(u, -clamp), clamp)
     # Horner, vectorised over channels: acc = A_k(u).
     for c in range(n_channels):
@@ -102,12 +131,13 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
     for m in range(n_coef - 2, -1, -1):
         for c in range(n_channels):
             acc[c] = acc[c] * u + coef[k, m, c]
+    gn = g * g if normalised else g
     if shared_span:
         e = (_dominance(tau, span, p) - cut[k]) * scale[k] * win
         for c in range(n_channels):
             d = weight[k, c] * e
-            numerator[c] += g * d * acc[c]
-            denominator[c] += d
+            numerator[c] += gn * d * acc[c]
+            denominator[c] += g * d
     else:
         for c in range(n_channels):
             tau = _plateau_tau(dt - offset[k, c], dur, duration_cap, plateau)
@@ -117,8 +147,8 @@ def _accumulate(t, k, mu, dur, dspan, g, coef, span_before, span_after, weight, 
                 span = span_after[k, c] * dspan
             if abs(tau) <= truncation * span:
                 d = weight[k, c] * ((_dominance(tau, span, p) - cut[k]) * scale[k] * win)
-                numerator[c] += g * d * acc[c]
-                denominator[c] += d
+                numerator[c] += gn * d * acc[c]
+                denominator[c] += g * d
 
 
 @njit(cache=True, inline="always")

@@ -17,11 +17,11 @@ from ._shared import _accumulate, _fade_weight, _finish
 #: :class:`dam_live.model.KernelArgs`: coef, span_before, span_after,
 #: weight, offset, power, cut, scale, truncation, epsilon, reach,
 #: normalised, shared_span, clamp, lead, window, min_duration, duration_cap,
-#: plateau, rest.
+#: plateau, hold, rest.
 _MODEL_TYPES = (
     "float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1], "
     "float64[::1], float64[::1], float64, float64, float64, boolean, boolean, float64, float64, float64, "
-    "float64, float64, float64, float64[::1]"
+    "float64, float64, float64, float64[::1], float64[::1]"
 )
 _BLOCK_SIGNATURE = (
     "void(float64[::1], int32[::1], float64[::1], float64[::1], float64[::1], float64[::1], "
@@ -36,7 +36,7 @@ _STREAMS_SIGNATURE = (
 @njit(_BLOCK_SIGNATURE, cache=True)
 def _evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_before, span_after, weight,
                     offset, power, cut, scale, truncation, epsilon, reach, normalised, shared_span, clamp, lead,
-                    window, min_duration, duration_cap, plateau, rest, out):
+                    window, min_duration, duration_cap, plateau, hold, rest, out):
     """Frames at sorted *times* of one stream into out (T, C).
 
     Instances are sorted by centre; a moving lower pointer skips the ones
@@ -57,9 +57,9 @@ def _evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_be
         j = lo
         while j < n and mu[j] <= t + reach:
             g = _fade_weight(t, fade[j], fade_length)
-            _accumulate(t, cls[j], mu[j], dur[j], dspan[j], g, coef, span_before, span_after, weight, offset,
+            _accumulate(t, cls[j], mu[j], dur[j], dspan[j], g, normalised, coef, span_before, span_after, weight, offset,
                         power, cut, scale, truncation, shared_span, clamp, lead, window, min_duration,
-                        duration_cap, plateau, acc, numerator, denominator)
+                        duration_cap, plateau, hold, acc, numerator, denominator)
             j += 1
         _finish(rest, numerator, denominator, epsilon, normalised, out[i])
 
@@ -67,7 +67,7 @@ def _evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_be
 @njit(_STREAMS_SIGNATURE, cache=True)
 def _evaluate_streams(times, counts, cls, mu, dur, dspan, fade, fade_length, coef, span_before,
                       span_after, weight, offset, power, cut, scale, truncation, epsilon, reach, normalised,
-                      shared_span, clamp, lead, window, min_duration, duration_cap, plateau, rest, out):
+                      shared_span, clamp, lead, window, min_duration, duration_cap, plateau, hold, rest, out):
     """One tick of many streams sharing one model: stream s at times[s] from
     its counts[s] instances (sorted by centre) in row s of the instance
     arrays, into out (S, C)."""
@@ -85,7 +85,7 @@ def _evaluate_streams(times, counts, cls, mu, dur, dspan, fade, fade_length, coe
             if mu[s, j] > t + reach:
                 break  # sorted by centre: the rest are further ahead
             g = _fade_weight(t, fade[s, j], fade_length)
-            _accumulate(t, cls[s, j], mu[s, j], dur[s, j], dspan[s, j], g, coef, span_before,
+            _accumulate(t, cls[s, j], mu[s, j], dur[s, j], dspan[s, j], g, normalised, coef, span_before,
                         span_after, weight, offset, power, cut, scale, truncation, shared_span, clamp, lead,
-                        window, min_duration, duration_cap, plateau, acc, numerator, denominator)
+                        window, min_duration, duration_cap, plateau, hold, acc, numerator, denominator)
         _finish(rest, numerator, denominator, epsilon, normalised, out[s])

@@ -26,7 +26,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ._shared import _dominance, _plateau_tau, _window_weight
+from ._shared import _animeme_time, _dominance, _plateau_tau, _window_weight
 
 
 @njit(cache=True)
@@ -142,7 +142,7 @@ def _cholesky_solve(a, b):
 @njit(cache=True)
 def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before,
                     span_after, weight, offset, power, cut, scale, order, truncation, epsilon, normalised,
-                    clamp, lead, window, min_duration, duration_cap, plateau, targets, gram, rhs, support, shift):
+                    clamp, lead, window, min_duration, duration_cap, plateau, hold, targets, gram, rhs, support, shift):
     n_coef = order + 1
     n_channels = targets.shape[1]
     n_groups = gram.shape[0]
@@ -177,7 +177,7 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                         if abs(tau) <= truncation * span:
                             d = weight[k, g] * ((_dominance(tau, span, power[k]) - cut[k]) * scale[k] * win)
                             dom[na] = d
-                            uu[na] = min(max(dt / max(dur[j], min_duration), -clamp), clamp)
+                            uu[na] = min(max(_animeme_time(dt, dur[j], min_duration, hold[k])[0], -clamp), clamp)
                             kk[na] = k
                             total += d
                             na += 1
@@ -209,7 +209,7 @@ def _dam_gram_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
 @njit(cache=True, parallel=True)
 def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
               weight, offset, power, cut, scale, order, truncation, epsilon, normalised, clamp, lead, window,
-              min_duration, duration_cap, plateau, targets, gram, rhs, n_chunks):
+              min_duration, duration_cap, plateau, hold, targets, gram, rhs, n_chunks):
     """Add the DAM animeme-step normal equations to gram and rhs.
 
     Column 0 of the design is the rest pose (an intercept of ones); column
@@ -227,7 +227,7 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
         _dam_gram_chunk(bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan,
                         instance_offsets, span_before, span_after, weight, offset, power, cut, scale, order,
                         truncation, epsilon, normalised, clamp, lead, window, min_duration, duration_cap, plateau,
-                        targets, grams[c], rhss[c], support, shift)
+                        hold, targets, grams[c], rhss[c], support, shift)
     for c in range(n_chunks):
         gram += grams[c]
         rhs += rhss[c]
@@ -236,7 +236,7 @@ def _dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_
 @njit(cache=True)
 def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
                     span_before, span_after, weight, offset, power, cut, scale, dcut, rest, truncation,
-                    epsilon, normalised, clamp, lead, window, min_duration, duration_cap, plateau, want_lead,
+                    epsilon, normalised, clamp, lead, window, min_duration, duration_cap, plateau, hold, want_lead,
                     want_power, targets, pred, grad_before,
                     grad_after, grad_weight, grad_offset, grad_power, support, shift):
     n_coef = coef.shape[1]
@@ -292,8 +292,7 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                     before_side[na, c] = before
                     any_inside = any_inside or e > 0.0
                 if any_inside:
-                    unit = max(dur[j], min_duration)
-                    u = dt / unit
+                    u, du_dt = _animeme_time(dt, dur[j], min_duration, hold[k])
                     held = u < -clamp or u > clamp
                     if held:
                         u = -clamp if u < 0.0 else clamp
@@ -305,7 +304,7 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                                 a_slope = a_slope * u + a_val
                                 a_val = a_val * u + coef[k, m, c]
                             amp[na, c] = a_val
-                            slope[na, c] = 0.0 if held else a_slope / unit
+                            slope[na, c] = 0.0 if held else a_slope * du_dt
                     else:
                         for c in range(n_channels):
                             amp[na, c] = coef[k, n_coef - 1, c]
@@ -346,7 +345,7 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
                         grad_power[ka] += dedd * d_pow[a, c]
                     if want_lead:
                         # the lead moves the centre earlier: dtau/dlead = 1 = -dtau/doffset,
-                        # and the animeme's u by 1 / dur (unless held)
+                        # and the animeme's u by du/dt (unless held)
                         lead_grad += -dedd * d_off[a, c] + gw * d * slope[a, c] * inv
     return loss, lead_grad
 
@@ -354,8 +353,8 @@ def _dam_loss_chunk(q0, q1, times, frame_offsets, cls, mu, dur, dspan, instance_
 @njit(cache=True, parallel=True)
 def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
               span_after, weight, offset, power, cut, scale, dcut, rest, truncation, epsilon, normalised, clamp,
-              lead, window, min_duration, duration_cap, plateau, want_lead, want_power, targets, pred, grad_before,
-              grad_after, grad_weight, grad_offset, grad_power, grad_lead, n_chunks):
+              lead, window, min_duration, duration_cap, plateau, hold, want_lead, want_power, targets, pred,
+              grad_before, grad_after, grad_weight, grad_offset, grad_power, grad_lead, n_chunks):
     """Squared error of DAM against targets, its prediction and gradients.
 
     Returns sum (w - y)**2 and writes pred (T, C); adds dE/dlog(sigma) to
@@ -380,8 +379,8 @@ def _dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef,
         losses[c], leads[c] = _dam_loss_chunk(
             bounds[c], bounds[c + 1], times, frame_offsets, cls, mu, dur, dspan, instance_offsets,
             coef, span_before, span_after, weight, offset, power, cut, scale, dcut, rest, truncation, epsilon,
-            normalised, clamp, lead, window, min_duration, duration_cap, plateau, want_lead, want_power, targets,
-            pred, befores[c], afters[c],
+            normalised, clamp, lead, window, min_duration, duration_cap, plateau, hold, want_lead, want_power,
+            targets, pred, befores[c], afters[c],
             weights[c], offsets[c], powers[c], support, shift)
     loss = 0.0
     for c in range(n_chunks):

@@ -113,10 +113,20 @@ def _dominance_params(span_before, weight, offset, power, taper, truncation):
     return weight, offset, power, cut, scale, dcut
 
 
+def _holds(hold, K: int) -> np.ndarray:
+    """The per-class holds (:func:`._shared._animeme_time`), zeros by default."""
+    if hold is None:
+        return np.zeros(K)
+    hold = np.ascontiguousarray(hold, np.float64)
+    if hold.shape != (K,) or not np.all(np.isfinite(hold)):
+        raise TrainingError(f"hold must be {K} finite numbers of seconds, got {hold.tolist()}")
+    return hold
+
+
 def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
                    *, order, truncation, epsilon, normalised, targets, channel_shared, weight=None, offset=None,
                    power=None, taper=False, clamp=math.inf, window=math.inf, lead=0.0, min_duration=0.0,
-                   duration_cap=0.3, plateau=0.0):
+                   duration_cap=0.3, plateau=0.0, hold=None):
     """Normal equations of the DAM animeme step (see :func:`._training._dam_gram`).
 
     The dominance is the model's general one (:mod:`dam_live.model`):
@@ -129,7 +139,9 @@ def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     lead already subtracted from *mu*, so the window follows the start), and
     *min_duration* the floor of the duration in the normalised time, and
     *plateau* the most seconds of an instance's length beyond *duration_cap*
-    held at its dominance's peak.
+    held at its dominance's peak, and *hold* [shape=(K,)] the seconds after
+    its start over which a class plays its animeme's first half, holding
+    A(0) after (silence; default 0: normalised time).
 
     Returns
     -------
@@ -149,7 +161,7 @@ def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets,
             span_before, span_after, weight, offset, power, cut, scale, int(order), float(truncation),
             float(epsilon), bool(normalised), float(clamp), float(lead), float(window), float(min_duration),
-            float(duration_cap), float(plateau), targets, gram, rhs)
+            float(duration_cap), float(plateau), _holds(hold, span_before.shape[0]), targets, gram, rhs)
     if _serial(*targets.shape):
         _dam_gram_chunk(0, frame_offsets.shape[0] - 1, *args,
                         *_class_support(span_before, span_after, offset, float(truncation)))
@@ -174,7 +186,8 @@ class DamLoss(NamedTuple):
 def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, coef, span_before,
                    span_after, rest, *, truncation, epsilon, normalised, targets, want_lead=True,
                    weight=None, offset=None, power=None, taper=False, clamp=math.inf, window=math.inf,
-                   lead=0.0, min_duration=0.0, duration_cap=0.3, plateau=0.0, want_power=False) -> DamLoss:
+                   lead=0.0, min_duration=0.0, duration_cap=0.3, plateau=0.0, hold=None,
+                   want_power=False) -> DamLoss:
     """DAM squared error, prediction and gradients (see :func:`._training._dam_loss`),
     with the general dominance of :func:`train_dam_gram`."""
     times, targets, coef = _f64(times, 1), _f64(targets, 2), _f64(coef, 3)
@@ -191,7 +204,7 @@ def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets, coef,
             span_before, span_after, weight, offset, power, cut, scale, dcut, _f64(rest, 1), float(truncation),
             float(epsilon), bool(normalised), float(clamp), float(lead), float(window), float(min_duration),
-            float(duration_cap), float(plateau), bool(want_lead),
+            float(duration_cap), float(plateau), _holds(hold, coef.shape[0]), bool(want_lead),
             bool(want_power), targets, pred,
             *grads, grad_power)
     if _serial(*targets.shape):

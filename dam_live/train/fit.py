@@ -46,8 +46,8 @@ from .. import __version__
 from ..errors import TrainingError
 from ..io.capture import Utterance
 from ..kernels.training import cholesky_solve, train_dam_gram, train_dam_loss
-from ..model import OUTPUT_FORMS, DamModel, default_fallbacks
-from ..phonemes import PHONEMES
+from ..model import LEAD_SILENCE, OUTPUT_FORMS, DamModel, default_fallbacks
+from ..phonemes import PHONEMES, SILENCE
 from ..timeline import instances_from_segments, resolve_segments
 from .channels import resolve_channels
 
@@ -99,6 +99,8 @@ FIT_DEFAULTS: dict[str, Any] = {
     "anticipation_limit": None,
     "min_duration": 0.0,
     "plateau": 0.0,
+    "silence_hold": 0.0,
+    "lead_silence": False,
     "fix_rest": False,
     "silence_at_rest": False,
     "refine": True,
@@ -134,6 +136,8 @@ class Packed(NamedTuple):
     dur, dspan : float64 [shape=(N,), seconds], duration and capped duration
     frame_phoneme : int32 [shape=(T,)], phoneme of the segment holding each frame
     frame_duration : float64 [shape=(T,), seconds], that segment's duration
+    leading, frame_leading : bool [shape=(N,), (T,)], a silence before the
+        utterance's first speech (the instance; the segment holding the frame)
     """
 
     uids: tuple[str, ...]
@@ -148,6 +152,18 @@ class Packed(NamedTuple):
     dspan: np.ndarray
     frame_phoneme: np.ndarray
     frame_duration: np.ndarray
+    leading: np.ndarray | None = None
+    frame_leading: np.ndarray | None = None
+
+    def classes_of(self, table: np.ndarray, lead: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """int32 class of every instance and of every frame's segment, by the
+        phoneme -> class *table*; leading silences take class *lead* when given."""
+        cls = np.ascontiguousarray(table[self.phoneme], np.int32)
+        frame_cls = np.ascontiguousarray(table[self.frame_phoneme], np.int32)
+        if lead is not None:
+            cls[self.leading] = lead
+            frame_cls[self.frame_leading] = lead
+        return cls, frame_cls
 
     @property
     def n_frames(self) -> int:
@@ -225,6 +241,7 @@ def pack_utterances(
     times, targets, frame_counts = [], [], [0]
     phoneme, centre, dur, dspan, counts = [], [], [], [], [0]
     frame_phoneme, frame_duration = [], []
+    leading, frame_leading = [], []
     channels = tuple(channels)
     for utterance in utterances:
         missing = [c for c in channels if c not in utterance.channels]
@@ -260,6 +277,11 @@ def pack_utterances(
         counts.append(len(segments))
         frame_phoneme.append(instances.cls[index])
         frame_duration.append((ends - starts)[index])
+        speech = [i for i, (p, _, _) in enumerate(segments) if p != SILENCE]
+        first_speech = speech[0] if speech else len(segments)
+        lead = np.arange(len(segments)) < first_speech  # segments before the first speech are silences
+        leading.append(lead[order])
+        frame_leading.append(lead[index])
     if not times:
         raise TrainingError("no utterances to train on")
     return Packed(
@@ -275,6 +297,8 @@ def pack_utterances(
         dspan=np.concatenate(dspan),
         frame_phoneme=np.concatenate(frame_phoneme).astype(np.int32),
         frame_duration=np.concatenate(frame_duration),
+        leading=np.concatenate(leading),
+        frame_leading=np.concatenate(frame_leading),
     )
 
 
@@ -346,6 +370,7 @@ def fit_settings(model: DamModel) -> dict[str, Any]:
             duration_cap=model.duration_cap, epsilon=model.epsilon, hold_ends=model.hold_ends,
             dominance=model.dominance, taper=model.taper, duration_exponent=model.duration_exponent,
             anticipation_limit=model.anticipation_limit, min_duration=model.min_duration, plateau=model.plateau,
+            silence_hold=model.silence_hold,
         )
     for key in ("sigma_bounds", "lead_bounds", "weight_bounds", "power_bounds", "offset_bounds"):
         settings[key] = tuple(settings[key])
@@ -375,7 +400,7 @@ def _check_settings(s: Mapping[str, Any]) -> None:
     low, high = s["offset_bounds"]
     if not (-0.5 <= low <= 0.0 <= high <= 0.5):
         raise bad("offset_bounds", "expected -0.5 <= low <= 0 <= high <= 0.5 seconds")
-    for name in ("taper", "refine", "silence_at_rest"):
+    for name in ("taper", "refine", "silence_at_rest", "lead_silence"):
         if not isinstance(s[name], bool):
             raise bad(name, "expected True or False")
     beta = s["duration_exponent"]
@@ -389,6 +414,9 @@ def _check_settings(s: Mapping[str, Any]) -> None:
     floor = s["min_duration"]
     if isinstance(floor, bool) or not isinstance(floor, (int, float)) or not 0.0 <= floor <= s["duration_cap"]:
         raise bad("min_duration", "expected seconds in [0, duration_cap]")
+    hold = s["silence_hold"]
+    if isinstance(hold, bool) or not isinstance(hold, (int, float)) or not (math.isfinite(hold) and 0.0 <= hold <= 10.0):
+        raise bad("silence_hold", "expected seconds in [0, 10] (0: off)")
     limit = s["anticipation_limit"]
     if limit is not None and not (isinstance(limit, (int, float)) and not isinstance(limit, bool)
                                   and math.isfinite(limit) and limit > 0):
@@ -442,8 +470,10 @@ class Dominance(NamedTuple):
 class _Problem:
     """The packed data plus the fixed settings of one fit."""
 
-    def __init__(self, packed: Packed, cls: np.ndarray, n_classes: int, s: Mapping[str, Any]) -> None:
+    def __init__(self, packed: Packed, cls: np.ndarray, n_classes: int, s: Mapping[str, Any],
+                 hold: np.ndarray | None = None, frame_cls: np.ndarray | None = None) -> None:
         self.p = packed
+        self.hold = np.zeros(n_classes) if hold is None else np.asarray(hold, np.float64)
         self.cls = np.ascontiguousarray(cls, np.int32)
         self.K = n_classes
         self.C = len(packed.channels)
@@ -460,14 +490,14 @@ class _Problem:
             silent = np.flatnonzero(packed.phoneme == _PHONEME_INDEX["sil"])
             if silent.size == 0:
                 raise TrainingError("silence_at_rest needs silence (sil) segments in the data")
-            silence = int(cls[silent[0]])
-            # Its animeme's columns are dropped from the animeme step: their coefficients stay 0.
-            self.frozen[1 + silence * (self.M + 1) : 1 + (silence + 1) * (self.M + 1)] = True
+            # Their animemes' columns are dropped from the animeme step: their coefficients stay 0.
+            for silence in np.unique(self.cls[silent]).tolist():  # sil, and the leading silence's class
+                self.frozen[1 + silence * (self.M + 1) : 1 + (silence + 1) * (self.M + 1)] = True
         # The pose prior as pseudo-observations (rows over rest + coefficients, and their
         # targets), and its normal-equation terms, made once for every animeme step.
         self.prior = None
         if s["pose_prior"] > 0:
-            rows, poses = _pose_prior_rows(self.K, self.M, _class_poses(packed, self.cls, n_classes))
+            rows, poses = _pose_prior_rows(self.K, self.M, _class_poses(packed, self.cls, n_classes, frame_cls))
             lam = float(s["pose_prior"])
             self.prior = (rows, poses, lam * rows.T @ rows, lam * rows.T @ poses)
         self.fixed_rest = None
@@ -484,7 +514,7 @@ class _Problem:
         return dict(
             weight=d.weight, offset=d.offset, power=d.power, taper=bool(self.s["taper"]), clamp=self.clamp,
             window=self.window, lead=float(d.lead), min_duration=float(self.s["min_duration"]),
-            duration_cap=float(self.s["duration_cap"]), plateau=float(self.s["plateau"]),
+            duration_cap=float(self.s["duration_cap"]), plateau=float(self.s["plateau"]), hold=self.hold,
         )
 
     def animeme_step(self, d: Dominance) -> tuple[np.ndarray, np.ndarray]:
@@ -570,13 +600,16 @@ def _pose_prior_rows(K: int, M: int, poses: np.ndarray) -> tuple[np.ndarray, np.
     return rows, targets
 
 
-def _class_poses(packed: Packed, cls: np.ndarray, n_classes: int) -> np.ndarray:
+def _class_poses(packed: Packed, cls: np.ndarray, n_classes: int, frame_cls: np.ndarray | None = None) -> np.ndarray:
     """Mean recorded pose [shape=(K, C)] of the frames of each class (the mean
-    of all frames for a class with none)."""
-    frame_class = np.empty(packed.n_frames, np.int64)
-    table = np.full(len(PHONEMES), -1, np.int64)
-    table[packed.phoneme] = cls  # phoneme -> class, as the instances map them
-    frame_class[:] = table[packed.frame_phoneme]
+    of all frames for a class with none); *frame_cls* gives each frame's class,
+    else it follows the instances' phoneme -> class map."""
+    if frame_cls is not None:
+        frame_class = np.asarray(frame_cls, np.int64)
+    else:
+        table = np.full(len(PHONEMES), -1, np.int64)
+        table[packed.phoneme] = cls  # phoneme -> class, as the instances map them
+        frame_class = table[packed.frame_phoneme]
     sums = np.zeros((n_classes, packed.targets.shape[1]))
     np.add.at(sums, frame_class, packed.targets)
     counts = np.bincount(frame_class, minlength=n_classes)[:, None]
@@ -961,6 +994,12 @@ def fit_dam(
         faster than this long ones).
         plateau (0.0 s) : a phoneme longer than the duration cap holds its
         dominance's peak over up to this many seconds of its extra length.
+        lead_silence (False) : a silence before an utterance's first speech
+            gets its own class, ``sil_lead`` (the breath before speech is not
+            the lips settling after it).
+        silence_hold (0.0 s) : a silence plays its animeme's first half over
+        this many seconds after its start and holds its middle pose after
+        (0: normalised time over its whole length, as every class).
         anticipation_limit (None) : seconds before its start that a phoneme
         may first influence the face (the live lookahead the model is fitted
         for: streaming at it equals the offline output).
@@ -1014,13 +1053,30 @@ def fit_dam(
         utterances, chosen, duration_cap=s["duration_cap"], duration_exponent=float(s["duration_exponent"]),
         min_duration=float(s["min_duration"]),
     )
-    classes, fallbacks, reasons = choose_classes(packed, min_frames=s["min_frames"])
-    table = class_table(classes, fallbacks)
-    problem = _Problem(packed, table[packed.phoneme], len(classes), s)
+    phoneme_classes, fallbacks, reasons = choose_classes(packed, min_frames=s["min_frames"])
+    table = class_table(phoneme_classes, fallbacks)
+    classes, lead = phoneme_classes, None
+    if s["lead_silence"]:
+        if SILENCE not in classes or int(packed.frame_leading.sum()) < s["min_frames"]:
+            raise TrainingError(f"lead_silence needs at least {s['min_frames']} frames of leading silence in the data")
+        classes, lead = (*phoneme_classes, LEAD_SILENCE), len(phoneme_classes)
+    hold = np.zeros(len(classes))
+    if s["silence_hold"] > 0:
+        if SILENCE not in classes:
+            raise TrainingError("silence_hold needs silence (sil) segments in the data")
+        hold[classes.index(SILENCE)] = float(s["silence_hold"])
+        if lead is not None:
+            hold[lead] = -float(s["silence_hold"])
+    cls, frame_cls = packed.classes_of(table, lead)
+    problem = _Problem(packed, cls, len(classes), s, hold, frame_cls)
     base = _base_dominance(problem.K, problem.C, s)
     started_from = None
     if start is not None:
-        base, started_from = _start_dominance(start, classes, chosen, s, packed, table, base)
+        whole = isinstance(start, DamModel) and tuple(start.classes) == tuple(classes)
+        base, started_from = _start_dominance(start, classes if whole else phoneme_classes, chosen, s, packed,
+                                              table, base)
+        if lead is not None and not whole:  # the leading silence starts as the silence
+            base = _copy_class(base, phoneme_classes.index(SILENCE))
     spans = _Spans(problem.K, problem.C, s, base, keep_power=s["power"] is not None or start is not None)
 
     fit = _fit_projected if s["method"] == "projected" else _fit_alternating
@@ -1052,7 +1108,7 @@ def fit_dam(
             validation, chosen, duration_cap=s["duration_cap"], duration_exponent=float(s["duration_exponent"]),
             min_duration=float(s["min_duration"]),
         )
-        held_out = _Problem(held, table[held.phoneme], len(classes), s)
+        held_out = _Problem(held, *_first(held.classes_of(table, lead)), len(classes), s, hold)
     validation_info = None
     if s["refine"]:
         if held_out is not None:
@@ -1125,6 +1181,7 @@ def fit_dam(
         anticipation_limit=None if s["anticipation_limit"] is None else float(s["anticipation_limit"]),
         min_duration=float(s["min_duration"]),
         plateau=float(s["plateau"]),
+        silence_hold=float(s["silence_hold"]),
         fallbacks=fallbacks,
         mean_durations=mean_durations(packed),
         metadata=meta,
@@ -1140,6 +1197,18 @@ def fit_dam(
     meta["training"] = {**dict(meta.get("training", {})), **info}
     model = model.replace(metadata=meta)
     return FitResult(model, history, rounds, converged, train_rmse, seconds, info)
+
+
+def _first(pair: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray]:
+    return (pair[0],)
+
+
+def _copy_class(d: Dominance, k: int) -> Dominance:
+    """*d* with one more class at the end, a copy of class *k*."""
+    def more(a: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(np.concatenate([a, a[k : k + 1]]))
+
+    return Dominance(more(d.before), more(d.after), more(d.weight), more(d.offset), more(d.power), d.lead)
 
 
 def _silence_pose(packed: Packed) -> list[float] | None:
