@@ -94,8 +94,9 @@ def test_say_without_outputs_shows_frames_on_stdout():
     assert all("JawOpen" in line for line in lines)
     assert any(" AE " in line for line in lines)
     opened = [float(re.search(r"JawOpen #* *([0-9.]+)", line).group(1)) for line in lines]
-    # The GRID-trained default opens the jaw within its data's range (0.25 on "map", rest 0.02).
-    assert max(opened) > 0.2
+    # The GRID-trained default opens the jaw within its data's range (about 0.2 on "map"
+    # from espeak-ng's timings, rest 0.02): clearly open, never beyond what the speaker does.
+    assert 0.15 < max(opened) < 0.6
 
 
 def test_say_nothing_is_a_clean_error():

@@ -363,3 +363,16 @@ def test_the_leading_silence_gets_its_own_class_and_holds(rng):
     speech_first = [Utterance(u.uid, u.events[1:], u.times, u.values, u.channels) for u in utterances]
     with pytest.raises(TrainingError, match="lead_silence"):
         _fit(speech_first, true, lead_silence=True)
+
+
+def test_with_silence_holds_the_fixed_rest_is_the_face_settled_after_speech(rng):
+    true = _true_model(rng, form="normalised")
+    utterances = _utterances(rng, true, n=6)
+    fitted = _fit(utterances, true, lead_silence=True, silence_hold=0.1, fix_rest=True, max_rounds=2).model
+    silence = fitted.classes.index("sil")
+    assert fitted.coefficients[silence, 0].tolist() == [0.0] * len(CHANNELS)  # A_sil(0) is the rest pose
+    settled = []
+    for u in utterances:
+        last = u.events[-1]  # the trailing silence, 0.3 s long
+        settled.append(u.values[(u.times >= last.start + 0.1) & (u.times < last.end)])
+    np.testing.assert_allclose(fitted.rest_pose, np.concatenate(settled).mean(axis=0), atol=1e-6)

@@ -40,6 +40,10 @@ def measure_training_speed(
     recipe : {"default_model", "cli"}
         The settings: those the embedded default model was trained with, or
         the defaults of ``dam-live train`` (:data:`~dam_live.train.fit.FIT_DEFAULTS`).
+        When the default model was started from a fitted Cohen-Massaro, its
+        recipe here fits that start first (timed as ``start_seconds``) and
+        runs the search for as many iterations as the model's validation
+        chose (``max_iterations``); ``recipe_seconds`` is start plus fit.
     cohen_massaro : bool, default True
         Also fit Cohen-Massaro (:func:`dam_live.train.baselines.fit_cohen_massaro`,
         as ``dam-live eval`` does) on the same utterances, channels and
@@ -75,7 +79,12 @@ def measure_training_speed(
 
     if recipe not in ("default_model", "cli"):
         raise ConfigError(f"recipe must be 'default_model' or 'cli', got {recipe!r}")
-    chosen = fit_settings(load_default_model()) if recipe == "default_model" else dict(FIT_DEFAULTS)
+    default = load_default_model()
+    chosen = fit_settings(default) if recipe == "default_model" else dict(FIT_DEFAULTS)
+    training = default.metadata.get("training", {}) if recipe == "default_model" else {}
+    from_cm = training.get("start") == "cohen_massaro"
+    if from_cm and isinstance(training.get("validation"), dict) and training["validation"].get("best_iteration"):
+        chosen["max_iterations"] = int(training["validation"]["best_iteration"])
     chosen.update(settings)
 
     started = time.perf_counter()
@@ -84,7 +93,10 @@ def measure_training_speed(
     warm = time.perf_counter()
     fit_dam(utterances[:3], channels=channels, max_rounds=1, dominance_iterations=1, min_frames=1)
     warm_up = time.perf_counter() - warm
-    result = fit_dam(utterances, channels=channels, **chosen)
+    start, start_seconds = None, 0.0
+    if from_cm:
+        start, start_seconds = _cohen_massaro_start(utterances, channels, chosen, quick)
+    result = fit_dam(utterances, channels=channels, start=start, **chosen)
     info = result.info
     figures = {
         "data": str(path),
@@ -97,6 +109,9 @@ def measure_training_speed(
         "warm_up_seconds": round(warm_up, 3),
         "fit_seconds": round(result.seconds, 3),
     }
+    if from_cm:
+        figures["start_seconds"] = round(start_seconds, 3)
+        figures["recipe_seconds"] = round(start_seconds + result.seconds, 3)
     if cohen_massaro:
         figures.update(_time_cohen_massaro(utterances, result.model, quick))
     figures.update({
@@ -110,13 +125,29 @@ def measure_training_speed(
     return figures
 
 
+def _cohen_massaro_start(utterances, channels, settings, quick: bool) -> tuple[Any, float]:
+    """The Cohen-Massaro a recipe starts from, fitted as ``dam-live train --start cohen-massaro`` fits it, and its seconds."""
+    from ..train.baselines import fit_cohen_massaro
+    from ..train.channels import resolve_channels
+    from ..train.fit import choose_classes, common_channels, pack_utterances
+
+    chosen = resolve_channels(channels, common_channels(utterances))
+    classes, fallbacks, _ = choose_classes(pack_utterances(utterances, chosen), min_frames=settings["min_frames"])
+    limits = dict(QUICK_COHEN_MASSARO) if quick else {}
+    started = time.perf_counter()
+    cm = fit_cohen_massaro(utterances, channels=chosen, classes=classes, fallbacks=fallbacks, **limits)
+    return cm, time.perf_counter() - started
+
+
 def _time_cohen_massaro(utterances, model, quick: bool) -> dict[str, Any]:
     """Fit Cohen-Massaro on DAM's utterances, channels and classes; its figures."""
     import os
 
+    from ..model import LEAD_SILENCE
     from ..train.baselines import fit_cohen_massaro
 
-    common = {"channels": tuple(model.channels), "classes": tuple(model.classes), "fallbacks": dict(model.fallbacks)}
+    classes = tuple(k for k in model.classes if k != LEAD_SILENCE)  # a class by context, not a phoneme's
+    common = {"channels": tuple(model.channels), "classes": classes, "fallbacks": dict(model.fallbacks)}
     limits = dict(QUICK_COHEN_MASSARO) if quick else {}
     warm = time.perf_counter()  # numba cache load / compile of its kernels, on three utterances
     fit_cohen_massaro(utterances[:3], max_shared_iterations=1, max_iterations=1, **common)

@@ -138,6 +138,7 @@ class Packed(NamedTuple):
     frame_duration : float64 [shape=(T,), seconds], that segment's duration
     leading, frame_leading : bool [shape=(N,), (T,)], a silence before the
         utterance's first speech (the instance; the segment holding the frame)
+    frame_since : float64 [shape=(T,), seconds], since that segment's start
     """
 
     uids: tuple[str, ...]
@@ -154,6 +155,7 @@ class Packed(NamedTuple):
     frame_duration: np.ndarray
     leading: np.ndarray | None = None
     frame_leading: np.ndarray | None = None
+    frame_since: np.ndarray | None = None
 
     def classes_of(self, table: np.ndarray, lead: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """int32 class of every instance and of every frame's segment, by the
@@ -241,7 +243,7 @@ def pack_utterances(
     times, targets, frame_counts = [], [], [0]
     phoneme, centre, dur, dspan, counts = [], [], [], [], [0]
     frame_phoneme, frame_duration = [], []
-    leading, frame_leading = [], []
+    leading, frame_leading, frame_since = [], [], []
     channels = tuple(channels)
     for utterance in utterances:
         missing = [c for c in channels if c not in utterance.channels]
@@ -282,6 +284,7 @@ def pack_utterances(
         lead = np.arange(len(segments)) < first_speech  # segments before the first speech are silences
         leading.append(lead[order])
         frame_leading.append(lead[index])
+        frame_since.append(t - starts[index])
     if not times:
         raise TrainingError("no utterances to train on")
     return Packed(
@@ -299,6 +302,7 @@ def pack_utterances(
         frame_duration=np.concatenate(frame_duration),
         leading=np.concatenate(leading),
         frame_leading=np.concatenate(frame_leading),
+        frame_since=np.concatenate(frame_since),
     )
 
 
@@ -508,6 +512,17 @@ class _Problem:
             silent = packed.frame_phoneme == _PHONEME_INDEX["sil"]
             if not np.any(silent):
                 raise TrainingError("fix_rest needs frames labelled silence (sil) in the data")
+            hold = float(s["silence_hold"])
+            if hold > 0:
+                # The face a silence after speech settles to (past its hold), which
+                # its animeme then holds: a long pause, the end of speech and an idle
+                # stream all show the same pose.
+                settled = silent & ~packed.frame_leading & (packed.frame_since >= hold)
+                if np.any(settled):
+                    silent = settled
+                    after = np.flatnonzero((packed.phoneme == _PHONEME_INDEX["sil"]) & ~packed.leading)
+                    silence = int(self.cls[after[0]])
+                    self.frozen[1 + silence * (self.M + 1)] = True  # A_sil(0) = 0: it rests at rest
             self.fixed_rest = packed.targets[silent].mean(axis=0)
 
     def _dominance_options(self, d: Dominance) -> dict[str, Any]:
@@ -1004,7 +1019,10 @@ def fit_dam(
         may first influence the face (the live lookahead the model is fitted
         for: streaming at it equals the offline output).
         fix_rest (False) : the rest pose is the mean recorded pose of the
-        silence frames instead of a fitted intercept.
+        silence frames instead of a fitted intercept; with ``silence_hold``,
+        of the frames of silences after speech past their hold (the face
+        settled after speech), and the silence's animeme holds it there
+        (A(0) = 0), so a long pause and an idle stream show the same pose.
         silence_at_rest (False) : the silence class's animeme is zero (the
         rest pose) all along: a silence holds the face at rest however long
         it is, instead of replaying the gestures the data has in silences
