@@ -30,21 +30,34 @@ def read_stderr_until(proc: subprocess.Popen, pattern: str, timeout: float = 30.
     Returns the match and the stderr read so far; kills the child and fails
     the test when the pattern does not come within *timeout* seconds.
     """
+    # Raw reads of the pipe's descriptor: a buffered readline() can pull several
+    # lines at once, and select() would then wait for bytes already read.
+    fd = proc.stderr.fileno()
     selector = selectors.DefaultSelector()
-    selector.register(proc.stderr, selectors.EVENT_READ)
+    selector.register(fd, selectors.EVENT_READ)
     seen = ""
+    pending = getattr(proc, "_stderr_pending", b"")  # what an earlier call read past its match
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    chunk = b""
+    while True:
+        pending += chunk
+        *lines, pending = pending.split(b"\n")
+        for i, raw in enumerate(lines):
+            line = raw.decode("utf-8", "replace") + "\n"
+            seen += line
+            match = re.search(pattern, line)
+            if match:
+                proc._stderr_pending = b"".join(r + b"\n" for r in lines[i + 1 :]) + pending
+                return match, seen
+        if time.monotonic() >= deadline:
+            break
         if not selector.select(timeout=0.2):
             if proc.poll() is not None:
                 break
+            chunk = b""
             continue
-        line = proc.stderr.readline().decode("utf-8", "replace")
-        if not line:
+        chunk = os.read(fd, 65536)
+        if not chunk:
             break
-        seen += line
-        match = re.search(pattern, line)
-        if match:
-            return match, seen
     proc.kill()
     raise AssertionError(f"no line matching {pattern!r}; stderr so far:\n{seen}")
