@@ -137,6 +137,11 @@ import numpy as np
 from .errors import ModelError, PhonemeError
 from .phonemes import PHONEMES, SILENCE, VOWELS, canonical, phoneme_to_oculus
 
+#: Largest |coefficient| and |rest pose| a model file may hold: blend weights
+#: are about 0-1, a trained animeme's coefficients a few units at most; 1e308
+#: would load and then put out inf.
+MAX_COEFFICIENT = 1e3
+
 #: The class of a silence before any speech of an utterance (optional in a
 #: model; not a phoneme: events say ``sil``, the evaluator picks the class).
 LEAD_SILENCE = "sil_lead"
@@ -599,7 +604,13 @@ def _validate(model: DamModel) -> None:
     if isinstance(order, bool) or not isinstance(order, int) or not 0 <= order <= 12:
         raise ModelError(f"order: expected an integer 0-12, got {order!r}")
 
-    put("coefficients", _array("coefficients", model.coefficients, (K, order + 1, C)))
+    coefficients = _array("coefficients", model.coefficients, (K, order + 1, C))
+    if np.abs(coefficients).max() > MAX_COEFFICIENT:
+        raise ModelError(
+            f"coefficients: |a| must be <= {MAX_COEFFICIENT:g} (blend weights are about 0-1), "
+            f"got {np.abs(coefficients).max()!r}"
+        )
+    put("coefficients", coefficients)
     sigma = _array("sigma", model.sigma, positive=True)
     if sigma.shape not in ((K,), (K, C)):
         raise ModelError(f"sigma: expected shape ({K},) or ({K}, {C}), got {sigma.shape}")
@@ -674,7 +685,10 @@ def _validate(model: DamModel) -> None:
         raise ModelError(f"lead: {model.lead!r} s is implausible; expected |lead| <= 0.5 s")
     put("lead", float(model.lead))
     rest = np.zeros(C) if model.rest_pose is None else model.rest_pose
-    put("rest_pose", _array("rest_pose", rest, (C,)))
+    rest_pose = _array("rest_pose", rest, (C,))
+    if np.abs(rest_pose).max() > MAX_COEFFICIENT:
+        raise ModelError(f"rest_pose: |value| must be <= {MAX_COEFFICIENT:g}, got {np.abs(rest_pose).max()!r}")
+    put("rest_pose", rest_pose)
 
     if not isinstance(model.fallbacks, Mapping):
         raise ModelError("fallbacks: expected an object mapping phonemes to classes")
@@ -755,10 +769,14 @@ def load_model(path: str | Path) -> DamModel:
         text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise ModelError(f"{path}: cannot read model file ({error.strerror})") from None
+    except UnicodeDecodeError:
+        raise ModelError(f"{path}: not a model file (not UTF-8 text; a model is JSON)") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as error:
         raise ModelError(f"{path}: not valid JSON (line {error.lineno}: {error.msg})") from None
+    except RecursionError:
+        raise ModelError(f"{path}: not a model file (JSON nested too deeply)") from None
     try:
         return DamModel.from_dict(data)
     except ModelError as error:

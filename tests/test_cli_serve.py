@@ -183,3 +183,15 @@ def test_flags_build_streams_and_outputs():
         build(build_parser().parse_args(["serve", "--vmc", "127.0.0.1:0"]))
     with pytest.raises(ConfigError):
         build(build_parser().parse_args(["serve", "--events-per-second", "-1"]))
+
+
+def test_an_empty_token_is_an_error_not_no_authentication(monkeypatch):
+    args = build_parser().parse_args(["serve", "--token", ""])
+    with pytest.raises(ConfigError, match="--token is empty"):
+        config_from_args(args)
+    monkeypatch.setenv("DAM_LIVE_TOKEN", "")
+    with pytest.raises(ConfigError, match="DAM_LIVE_TOKEN is set but empty"):
+        config_from_args(build_parser().parse_args(["serve"]))
+    monkeypatch.setenv("DAM_LIVE_TOKEN", "s3cret")
+    assert config_from_args(build_parser().parse_args(["serve"])).token == "s3cret"
+    assert config_from_args(build_parser().parse_args(["serve", "--token", "other"])).token == "other"

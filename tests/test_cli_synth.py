@@ -42,6 +42,36 @@ def test_bad_input_is_an_error_not_a_traceback(tmp_path, capsys):
     assert "read as silence" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    "record, message",
+    [
+        ('{"phoneme": "AA", "start": 0.1, "end": 1e12}', "past --max-seconds 3600"),  # 437 TiB before
+        ('{"phoneme": "AA", "start": 0.1, "end": 1e5}', "past --max-seconds 3600"),  # 6 million rows before
+        ('{"phoneme": "AA", "start": -2.0, "end": -1.0}', "starts at -2.0 s"),  # 0 frames before
+    ],
+)
+def test_absurd_times_are_refused_before_the_output_is_touched(tmp_path, capsys, record, message):
+    src = tmp_path / "p.jsonl"
+    src.write_text(record + "\n")
+    out = tmp_path / "frames.csv"
+    out.write_text("earlier output\n")
+    assert main(["synth", "--phonemes", str(src), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert message in err and str(src) in err
+    assert out.read_text() == "earlier output\n"  # not overwritten
+
+
+def test_bad_rates_and_out_paths_are_refused(tmp_path, capsys):
+    assert main(["synth", "--text", "hi", "--fps", "0"]) == 1  # it silently became 60 in serve before
+    assert "--fps must be in (0, 1000]" in capsys.readouterr().err
+    assert main(["synth", "--text", "hi", "--out", str(tmp_path / "missing" / "x.csv")]) == 1
+    assert "does not exist" in capsys.readouterr().err
+    src = tmp_path / "long.jsonl"
+    src.write_text('{"phoneme": "AA", "start": 0.0, "end": 4000.0}\n')
+    assert main(["synth", "--phonemes", str(src), "--max-seconds", "5000", "--out", str(tmp_path / "x.csv"),
+                 "--fps", "1"]) == 0  # raised on purpose
+
+
 @pytest.mark.slow  # a subprocess
 def test_python_dash_m_and_stdin():
     result = subprocess.run(

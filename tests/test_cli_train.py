@@ -95,3 +95,11 @@ def test_eval_needs_train_data(capsys):
     with pytest.raises(SystemExit):
         main(["eval"])
     assert "--train" in capsys.readouterr().err
+
+
+def test_a_bad_out_path_fails_before_any_work(tmp_path, capsys):
+    # It failed only after the whole fit before: the folder is checked first
+    # (the data here would not even load).
+    assert main(["train", str(tmp_path / "no-data"), "--out", str(tmp_path / "missing" / "m.json")]) != 0
+    err = capsys.readouterr().err
+    assert "--out" in err and "does not exist" in err and "no-data" not in err

@@ -49,3 +49,14 @@ def test_unknown_phoneme_fallback_is_counted():
 def test_missing_file(tmp_path):
     with pytest.raises(DataError, match="cannot read"):
         read_phoneme_jsonl(tmp_path / "none.jsonl")
+
+
+def test_binary_and_absurdly_nested_files_name_the_file(tmp_path):
+    binary = tmp_path / "take.wav"
+    binary.write_bytes(b"RIFF\x24\x08\x00\x00WAVEfmt \x10\x00\x00\x00\x01\x00\xff\xfe\x80")
+    with pytest.raises(DataError, match=r"take\.wav: not phoneme JSON Lines \(not UTF-8"):
+        read_phoneme_jsonl(binary)
+    nested = tmp_path / "nested.jsonl"
+    nested.write_text("[" * 100000 + "]" * 100000 + "\n")
+    with pytest.raises(DataError, match=r"nested\.jsonl, line 1: .*nested too deeply"):
+        read_phoneme_jsonl(nested)

@@ -177,6 +177,8 @@ HEADER = "Timecode,BlendShapeCount,JawOpen,MouthClose\n"
         ("00:00:00:00.000,2,0.1,\n", r"line 2, column 'MouthClose': not a number: ''"),
         ("00:00:00:00.000,2,0.1,abc\n", r"line 2, column 'MouthClose': not a number"),
         ("00:00:00:00.000,2,inf,0.1\n", r"column 'JawOpen': value is 'inf'"),
+        # it trained a model with coefficients near 1e306 before
+        ("00:00:00:00.000,2,0.1,0.2\n00:00:00:01.000,2,1e308,0.1\n", r"line 3, column 'JawOpen': '1e308' is not a blend weight"),
         ("00:00:00:00.000,2,0.1,0.2\n0:0:xx:01,2,0.1,0.2\n", r"line 3: bad timecode '0:0:xx:01'"),
         ("00:00:00:00.000,2,0.1,0.2\n00:00:00:01.000,2,0.1\n", r"line 3 has 3 fields, the header has 4"),
         ("00:00:00:01.000,2,0.1,0.2\n00:00:00:01.000,2,0.1,0.2\n", r"line 3: time .* does not come after"),

@@ -83,6 +83,11 @@ def test_config_file_with_relative_paths(tmp_path):
         ({"streams": [{"gain": 0}]}, "gain"),
         ({"streams": [{"gain": "loud"}]}, "gain"),
         ({"fps": 0, "streams": [{}]}, "fps"),
+        ({"fps": 1e9, "streams": [{}]}, "fps: must be <= 1000"),
+        ({"lookahead": 1e9, "streams": [{}]}, "lookahead: must be <= 10"),
+        ({"streams": [{"offset": 1e308}]}, r"streams\[0\].offset: must be <= 10"),
+        ({"streams": [{"offset": -11}]}, r"streams\[0\].offset: must be >= -10"),
+        ({"token": "", "streams": [{}]}, "token"),
         ({"limits": {"max_clients": 1.5}, "streams": [{}]}, "integer"),
         ({"limits": {"speed": 1}, "streams": [{}]}, "unknown key"),
         ({"ws": "nowhere:port", "streams": [{}]}, "port"),
@@ -158,6 +163,12 @@ def test_flags_over_a_config_file(tmp_path):
         ({"ws": "nowhere:port"}, "--ws"),
         ({"osc_in": "[::1"}, "--osc-in"),
         ({"vmc": "127.0.0.1:0"}, "--vmc"),
+        ({"fps": 0}, "--fps: must be >= 1"),  # it silently became 60 before
+        ({"fps": float("nan")}, "--fps: expected a number"),
+        ({"lookahead": 1e9}, "--lookahead: must be <= 10"),
+        ({"lookahead": -0.1}, "--lookahead: must be >= 0"),
+        ({"token": ""}, "--token is empty"),  # it meant "no authentication" before
+        ({"token": "   "}, "--token is empty"),
     ],
 )
 def test_bad_flags_name_the_flag(kwargs, message):

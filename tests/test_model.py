@@ -132,6 +132,8 @@ def _bad(tmp_path, mutate):
         (lambda d: d.update(silence_hold=0.5, classes=[_unused(d), *d["classes"][1:]]), "silence_hold"),  # no sil
         (lambda d: d.update(classes=["sil_lead", *d["classes"][1:]]), "classes"),  # the leading silence needs sil
         (lambda d: d.update(colour="red"), "colour"),
+        (lambda d: d["coefficients"][0][0].__setitem__(0, 1e308), "coefficients"),  # loaded, then output inf
+        (lambda d: d.update(rest_pose=[1e308] * len(d["rest_pose"])), "rest_pose"),
         (lambda d: d["coefficients"][0][0].__setitem__(0, None), "coefficients"),
     ],
 )
@@ -198,3 +200,14 @@ def test_the_leading_silence_class_and_the_silence_holds(rng):
     assert "sil_lead" not in model.fallbacks.values()  # no phoneme falls back to it
     plain = random_model(rng)
     assert plain.lead_class == plain.class_of("sil") and not plain.hold_array().any()
+
+
+def test_binary_and_absurdly_nested_model_files_name_the_file(tmp_path):
+    binary = tmp_path / "model.bin"
+    binary.write_bytes(bytes(range(256)))
+    with pytest.raises(ModelError, match=r"model\.bin: not a model file \(not UTF-8"):
+        load_model(binary)
+    nested = tmp_path / "nested.json"
+    nested.write_text("[" * 100000 + "]" * 100000)
+    with pytest.raises(ModelError, match=r"nested\.json: not a model file \(JSON nested too deeply\)"):
+        load_model(nested)

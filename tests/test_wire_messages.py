@@ -297,6 +297,16 @@ def test_transport_checks_answer_with_the_transport_errors(data, text):
     assert encode_transport_error(info.value.code, str(info.value)) == text
 
 
+def test_nesting_under_the_size_limit_is_bad_json_not_a_recursion_error():
+    deep = "[" * 30000 + "]" * 30000  # 60 kB, under the 64 kB limit; json.loads recurses per level
+    with pytest.raises(ProtocolError) as info:
+        check_transport_message(deep)
+    assert info.value.code == "bad_json" and "nested too deeply" in str(info.value)
+    with pytest.raises(ProtocolError) as info:
+        parse_message(deep)
+    assert info.value.code == "bad_json"
+
+
 def test_transport_checks_pass_messages_on_and_take_hello_as_sent():
     assert check_transport_message('{"type":"phonemes","phonemes":[]}') is None
     assert check_transport_message('{"phoneme":"AA","start":NaN}') is None  # the runner answers that one

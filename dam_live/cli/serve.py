@@ -81,7 +81,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--stream", default="main", metavar="NAME", help='name of the default stream (default: "main")')
     safety = parser.add_argument_group("limits")
-    safety.add_argument("--token", help="shared secret WebSocket clients must send (or env DAM_LIVE_TOKEN)")
+    safety.add_argument(
+        "--token",
+        help="shared secret WebSocket clients must send; other users of this machine can read a command line, "
+        "so prefer the environment variable DAM_LIVE_TOKEN (an empty one is an error, not 'no token')",
+    )
     safety.add_argument("--max-clients", type=int, help="WebSocket clients at once (default: 8)")
     safety.add_argument("--max-message-bytes", type=int, help="largest inbound message (default: 65536)")
     safety.add_argument("--events-per-second", type=float, help="phoneme events per second per client (default: 200)")
@@ -94,7 +98,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
     return config_from_flags(
         config=args.config, stream=args.stream, model=args.model, retarget=args.retarget, gain=args.gain,
         fps=args.fps, lookahead=args.lookahead, ws=args.ws, osc_in=args.osc_in, stdin=args.stdin,
-        token=args.token or os.environ.get("DAM_LIVE_TOKEN"),
+        token=args.token if args.token is not None else os.environ.get("DAM_LIVE_TOKEN"),
         limits={"max_clients": args.max_clients, "max_message_bytes": args.max_message_bytes,
                 "events_per_second": args.events_per_second},
         vmc=args.vmc, vrchat=args.vrchat, livelink=args.livelink, vmc_bundled=not args.vmc_unbundled,

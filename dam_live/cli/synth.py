@@ -7,6 +7,9 @@ import sys
 
 __all__ = ["register"]
 
+#: The longest input ``synth`` takes by default (an hour of speech: 216,000 frames at 60 fps).
+MAX_SECONDS = 3600.0
+
 _DESCRIPTION = """\
 Synthesise blend-shape frames offline from timed phonemes or text.
 
@@ -46,6 +49,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="map unknown phonemes to silence and clip overlapping events, with a warning, "
         "instead of stopping with an error",
     )
+    parser.add_argument(
+        "--max-seconds", type=float, default=MAX_SECONDS, metavar="S",
+        help=f"refuse input whose events end later than this (default: {MAX_SECONDS:g} s; a typo like "
+        '"end": 1e5 would otherwise write millions of rows)',
+    )
     parser.add_argument("--max-frames", type=int, metavar="N", help=argparse.SUPPRESS)  # for benchmarks
     parser.set_defaults(handler=run)
 
@@ -58,9 +66,14 @@ def run(args: argparse.Namespace) -> int:
     from ..phonemes import PhonemeMapper
     from ..sources.text import text_to_events
     from ..synth import frame_times, synthesize
+    from ._paths import check_output_path
 
-    if not args.fps > 0:
-        raise ConfigError(f"--fps must be > 0, got {args.fps}")
+    if not 0 < args.fps <= 1000:
+        raise ConfigError(f"--fps must be in (0, 1000] frames per second, got {args.fps}")
+    if not 0 < args.max_seconds < float("inf"):
+        raise ConfigError(f"--max-seconds must be a positive number of seconds, got {args.max_seconds}")
+    if args.out:
+        check_output_path(args.out, "--out")
     model = load_model(args.model) if args.model else load_default_model()
     if args.text is not None:
         events = text_to_events(args.text, model, rate=args.rate)
@@ -76,6 +89,15 @@ def run(args: argparse.Namespace) -> int:
     if not events:
         raise DataError("no phoneme events in the input")
     end = max(e.end if e.end is not None else e.start + model.mean_duration(e.phoneme) for e in events)
+    where = args.phonemes if args.phonemes is not None else "--text"
+    first = min(e.start for e in events)
+    if first < 0:
+        raise DataError(f"{where}: an event starts at {first!r} s; times are seconds from 0 (shift them)")
+    if end > args.max_seconds:
+        raise DataError(
+            f"{where}: the events end at {end!r} s, past --max-seconds {args.max_seconds:g}: "
+            f"check the times (seconds, not milliseconds?) or raise --max-seconds"
+        )
     times = frame_times(end, args.fps, start=0.0)
     if args.max_frames is not None:
         times = times[: args.max_frames]

@@ -220,7 +220,9 @@ def run(args: argparse.Namespace) -> int:
     from ..io.dataset import load_dataset
     from ..train.split import SPLIT_SALT, split_utterances
     from ..train.fit import fit_dam
+    from ._paths import check_output_path
 
+    check_output_path(args.out, "--out")  # before the data loads and the fit runs (minutes)
     started = time.perf_counter()
     progress = not args.no_progress and sys.stderr.isatty()
     utterances, report = load_dataset(args.data, skip_bad=args.skip_bad, limit=args.limit, progress=progress)

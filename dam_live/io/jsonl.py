@@ -38,6 +38,8 @@ def parse_phoneme_line(line: str, *, mapper: PhonemeMapper | None = None) -> Pho
         record = json.loads(text)
     except json.JSONDecodeError as error:
         raise DataError(f"not JSON ({error.msg} at column {error.colno})") from None
+    except RecursionError:
+        raise DataError("not a phoneme event (JSON nested too deeply)") from None
     if not isinstance(record, dict):
         raise DataError(f"expected a JSON object, got {type(record).__name__}")
     missing = [key for key in ("phoneme", "start") if key not in record]
@@ -72,6 +74,8 @@ def read_phoneme_jsonl(
                 return _read_lines(handle, str(path), mapper)
         except OSError as error:
             raise DataError(f"{path}: cannot read ({error.strerror})") from None
+        except UnicodeDecodeError as error:
+            raise DataError(f"{path}: not phoneme JSON Lines (not UTF-8 text at byte {error.start})") from None
     return _read_lines(source, getattr(source, "name", "<stream>"), mapper)
 
 

@@ -58,6 +58,9 @@ _TIME_COLUMNS = {"time": 1.0, "t": 1.0, "time_s": 1.0, "seconds": 1.0, "time_ms"
 # Timecode rates cameras and phones use; a guess picks the smallest above
 # the largest frame number when no second boundary is seen.
 _STANDARD_RATES = (24, 25, 30, 48, 50, 60, 72, 90, 100, 120, 240)
+#: Largest |cell| a capture may hold: blend weights are 0-1 (head angles a few radians); a
+#: cell of 1e308 trained a model with coefficients near 1e306.
+MAX_CAPTURE_VALUE = 1e3
 
 
 def parse_timecode(text: str, fps: float) -> float:
@@ -375,7 +378,7 @@ def _parse_values(
         )
     except ValueError:
         values = None
-    if values is None or not np.isfinite(values).all():
+    if values is None or not (np.isfinite(values).all() and np.abs(values).max(initial=0.0) <= MAX_CAPTURE_VALUE):
         # Slow path only to name the first bad cell.
         for k, number in enumerate(table.numbers):
             row = next(csv.reader([table.lines[k]]))
@@ -388,6 +391,11 @@ def _parse_values(
                     ) from None
                 if not math.isfinite(value):
                     raise DataError(f"{path}: line {number}, column {name!r}: value is {row[i]!r}")
+                if abs(value) > MAX_CAPTURE_VALUE:
+                    raise DataError(
+                        f"{path}: line {number}, column {name!r}: {row[i]!r} is not a blend weight "
+                        f"(|value| <= {MAX_CAPTURE_VALUE:g}; weights are 0-1)"
+                    )
         raise DataError(f"{path}: cannot parse the values")  # pragma: no cover
     return values.reshape(len(table.lines), len(columns))
 

@@ -57,6 +57,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
+from ..wire.messages import MAX_OFFSET
 
 __all__ = [
     "OUTPUT_TYPES",
@@ -166,14 +167,23 @@ class ServeConfig:
     limits: dict[str, float] = field(default_factory=dict)
 
 
-def _number(value: Any, where: str, *, minimum: float | None = None, integer: bool = False) -> float:
+def _number(value: Any, where: str, *, minimum: float | None = None, maximum: float | None = None,
+            integer: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ConfigError(f"{where}: expected a number, got {value!r}")
     if integer and not float(value).is_integer():
         raise ConfigError(f"{where}: expected an integer, got {value!r}")
     if minimum is not None and value < minimum:
         raise ConfigError(f"{where}: must be >= {minimum:g}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise ConfigError(f"{where}: must be <= {maximum:g}, got {value!r}")
     return int(value) if integer else float(value)
+
+
+#: Bounds of the timing settings: a frame rate a renderer can take, a
+#: lookahead and a stream offset within the WebSocket protocol's +-10 s.
+MAX_FPS = 1000.0
+MAX_SECONDS = MAX_OFFSET
 
 
 def _string(value: Any, where: str) -> str:
@@ -214,9 +224,9 @@ def config_from_dict(data: Any, *, where: str = "config", base: Path | None = No
         raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}; allowed: {', '.join(sorted(_TOP_KEYS))}")
     config = ServeConfig()
     if "fps" in data:
-        config.fps = _number(data["fps"], f"{where}: fps", minimum=1)
+        config.fps = _number(data["fps"], f"{where}: fps", minimum=1, maximum=MAX_FPS)
     if "lookahead" in data:
-        config.lookahead = _number(data["lookahead"], f"{where}: lookahead", minimum=0)
+        config.lookahead = _number(data["lookahead"], f"{where}: lookahead", minimum=0, maximum=MAX_SECONDS)
     if data.get("ws") is not None:
         config.ws = _address(data["ws"], f"{where}: ws", DEFAULT_PORTS["ws"])
     if data.get("token") is not None:
@@ -254,7 +264,7 @@ def config_from_dict(data: Any, *, where: str = "config", base: Path | None = No
             model=model if model == "default" else _resolve(model, base),
             retarget=_resolve(retarget, base) if _looks_like_file(retarget) else retarget,
             target_prefix=str(item.get("target_prefix", "")),
-            offset=_number(item.get("offset", 0.0), f"{at}.offset"),
+            offset=_number(item.get("offset", 0.0), f"{at}.offset", minimum=-MAX_SECONDS, maximum=MAX_SECONDS),
             gain=_number(item.get("gain", 1.0), f"{at}.gain"),
         )
         if not 0 < stream.gain <= 100:
@@ -418,14 +428,20 @@ def config_from_flags(
     if gain is not None:
         first.gain = gain  # checked by the retargeter
     if fps is not None:
-        result.fps = fps
+        result.fps = _number(fps, "--fps", minimum=1, maximum=MAX_FPS)
     if lookahead is not None:
-        result.lookahead = lookahead
+        result.lookahead = _number(lookahead, "--lookahead", minimum=0, maximum=MAX_SECONDS)
     if ws:
         result.ws = parse_host_port(ws, default_port=DEFAULT_PORTS["ws"], what="--ws")
     if osc_in:
         result.osc_in = parse_host_port(osc_in, default_port=DEFAULT_PORTS["osc_in"], what="--osc-in")
-    result.token = token or result.token
+    if token is not None:
+        if not token.strip():
+            raise ConfigError(
+                "--token is empty (or DAM_LIVE_TOKEN is set but empty): give a secret, or leave both out "
+                "for no authentication"
+            )
+        result.token = token
     for key, value in (limits or {}).items():
         if value is None:
             continue

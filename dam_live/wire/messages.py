@@ -527,6 +527,8 @@ def check_transport_message(data: Any, *, max_bytes: int | None = DEFAULT_MAX_ME
         raise protocol_error("too_large", f"messages are limited to {max_bytes} bytes")
     try:
         value = json.loads(data)
+    except RecursionError:  # "[" * 30000 fits the size limit; json recurses per level
+        raise protocol_error("bad_json", "not JSON: nested too deeply") from None
     except ValueError as error:
         raise protocol_error("bad_json", f"not JSON: {error}") from None
     if not isinstance(value, dict):
