@@ -138,9 +138,10 @@ from .errors import ModelError, PhonemeError
 from .phonemes import PHONEMES, SILENCE, VOWELS, canonical, phoneme_to_oculus
 
 #: Largest |coefficient| and |rest pose| a model file may hold: blend weights
-#: are about 0-1, a trained animeme's coefficients a few units at most; 1e308
-#: would load and then put out inf.
-MAX_COEFFICIENT = 1e3
+#: are about 0-1 and a trained animeme's coefficients a few units (a fit with
+#: almost no ridge on little data can reach thousands); 1e308 would load and
+#: then put out inf.
+MAX_COEFFICIENT = 1e6
 
 #: The class of a silence before any speech of an utterance (optional in a
 #: model; not a phoneme: events say ``sil``, the evaluator picks the class).
