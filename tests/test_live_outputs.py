@@ -148,7 +148,13 @@ def test_vrchat_and_livelink_payloads(rng):
     frame = decode_livelink(packet)
     assert (frame.subject, frame.frame_number) == ("face", 60)
     np.testing.assert_array_equal(frame.arkit, values.astype(np.float32))
-    assert decode_livelink(livelink.send("face", -1.0, 0, values).datagrams[0]).frame_number == 0  # clamped at 0
+    # a stream's clock that starts below 0 (the lookahead) is shifted by whole seconds, so
+    # each frame keeps its own number (clamping to 0 made every early frame "frame 0")
+    early = LiveLinkOutput(port=11111, fps=60)
+    early.bind("face", ARKIT_NAMES)
+    numbers = [decode_livelink(early.send("face", -0.5 + k / 60, k, values).datagrams[0]).frame_number
+               for k in range(120)]
+    assert numbers[0] == 30 and np.all(np.diff(numbers) == 1)
     with pytest.raises(ConfigError, match="52 ARKit"):
         LiveLinkOutput().bind("face", ("JawOpen",))
 

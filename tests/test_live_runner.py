@@ -8,6 +8,8 @@ in test_live_server.py.
 
 from __future__ import annotations
 
+import math
+
 import json
 
 import numpy as np
@@ -360,12 +362,15 @@ def test_emit_returns_the_payloads_and_sends_nothing(model):
         assert isinstance(payload, Datagrams)
         by_output.setdefault(id(output), []).append(payload)
     assert [len(by_output[id(o)]) for o in (*vmc, vrchat, livelink)] == [30] * 4
+    first = frames["a", 0][0]
+    shift = float(math.ceil(-first)) if first < 0 else 0.0  # whole seconds keep Live Link times >= 0
     for seq in range(30):
         a, b = by_output[id(vmc[0])][seq], by_output[id(vmc[1])][seq]
         assert a == Datagrams("a", encode_blend_frame(ARKIT_NAMES, frames["a", seq][1]))
         assert b == Datagrams("b", encode_blend_frame(ARKIT_NAMES, frames["b", seq][1], bundled=False))
         t, values = frames["a", seq]
-        assert by_output[id(livelink)][seq] == Datagrams("a", [LiveLinkEncoder(subject="a", fps=60).encode(values, t=max(t, 0.0))])
+        expected = LiveLinkEncoder(subject="a", fps=60).encode(values, t=t + shift)
+        assert by_output[id(livelink)][seq] == Datagrams("a", [expected])
         _, _, _, rig_values = collect_vrchat.frames[seq]
         encoder = VRChatParameterEncoder(collect_vrchat.names["a"])
         assert by_output[id(vrchat)][seq] == Datagrams("a", encoder.encode(rig_values))

@@ -103,6 +103,22 @@ def test_encoder_frame_time_from_seconds():
     assert frame_time(1.0, 30) == (30, 0.0)
 
 
+def test_every_tick_is_its_own_frame_and_the_sub_frame_stays_below_one():
+    # 40 of 173 packets carried a sub-frame of exactly 1.0 (frame k-1 + 0.99999999
+    # rounded to float32), so frame numbers repeated and then skipped.
+    encoder = LiveLinkEncoder(device_id="d", subject="s", fps=60)
+    start = 1797478689.434330 % 86400  # a wall-clock-sized time of day
+    frames = [decode_livelink(encoder.encode(np.zeros(52), t=start + k / 60)) for k in range(2000)]
+    numbers = np.array([f.frame_number for f in frames])
+    subs = np.array([f.subframe for f in frames])
+    assert np.all(np.diff(numbers) == 1) and np.all((subs >= 0) & (subs < 1))
+    for k in range(0, 200000, 7):  # ticks at k / fps exactly, as a frame clock makes them
+        number, sub = frame_time(k / 60, 60)
+        assert number == k and sub == 0.0
+    number, sub = frame_time((5 + 0.99999999) / 60, 60)
+    assert (number, sub) == (6, 0.0)  # rounds to 1.0 in float32: the next frame
+
+
 def test_frame_numbers_wrap_instead_of_overflowing():
     packet = encode_livelink(np.zeros(52), frame_number=2**31 + 5)
     assert decode_livelink(packet).frame_number == 5

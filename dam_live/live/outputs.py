@@ -342,6 +342,11 @@ class LiveLinkOutput(UdpOutput):
         super().__init__(host=host, port=port, rate=rate)
         self.subject, self.fps = subject, int(round(fps))
         self._encoders: dict[str, LiveLinkEncoder] = {}
+        # Per stream, whole seconds added to its times: a stream's clock starts
+        # below 0 (the lookahead), and Live Link frame times must not (clamping
+        # them made every early frame "frame 0"); a whole-second shift keeps
+        # one frame number per frame.
+        self._shift: dict[str, float] = {}
 
     def bind(self, stream: str, names: Sequence[str]) -> None:
         if tuple(names) != ARKIT_NAMES:
@@ -350,7 +355,10 @@ class LiveLinkOutput(UdpOutput):
         self._bound(stream)
 
     def send(self, stream: str, t: float, seq: int, values: np.ndarray) -> Datagrams:
-        return Datagrams(stream, [self._encoders[stream].encode(values, t=max(t, 0.0))])
+        shift = self._shift.get(stream)
+        if shift is None:
+            shift = self._shift[stream] = float(math.ceil(-t)) if t < 0 else 0.0
+        return Datagrams(stream, [self._encoders[stream].encode(values, t=max(t + shift, 0.0))])
 
 
 # -- WebSocket -----------------------------------------------------------------

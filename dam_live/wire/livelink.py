@@ -114,12 +114,27 @@ class LiveLinkFrame:
 
 
 def frame_time(t: float, fps: int = DEFAULT_FPS) -> tuple[int, float]:
-    """Split time *t* (seconds) into (frame number, sub-frame) at *fps*."""
+    """Split time *t* (seconds) into (frame number, sub-frame) at *fps*.
+
+    The sub-frame is in [0, 1) *as the float32 the packet carries*: a time a
+    hair before a frame boundary (k / fps computed in floating point) is
+    frame k with sub-frame 0, not frame k - 1 with a sub-frame that rounds
+    to 1.0 (which repeated frame k - 1 and then skipped k).
+    """
     if not math.isfinite(t) or t < 0:
         raise ProtocolError(f"Live Link frame time must be finite and >= 0, got {t!r}")
     position = t * fps
-    frame = math.floor(position)
-    return frame % _FRAME_NUMBER_MODULUS, position - frame
+    frame = math.floor(position + _BOUNDARY_SLACK)
+    sub = position - frame
+    if sub < _BOUNDARY_SLACK:  # within rounding of the boundary: on it
+        sub = 0.0
+    if np.float32(sub) >= 1.0:
+        frame, sub = frame + 1, 0.0
+    return frame % _FRAME_NUMBER_MODULUS, sub
+
+
+#: Frames: a position this close below a whole frame is that frame.
+_BOUNDARY_SLACK = 1e-6
 
 
 def _length_prefixed(text: str, what: str) -> bytes:
