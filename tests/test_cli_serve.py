@@ -195,3 +195,29 @@ def test_an_empty_token_is_an_error_not_no_authentication(monkeypatch):
     monkeypatch.setenv("DAM_LIVE_TOKEN", "s3cret")
     assert config_from_args(build_parser().parse_args(["serve"])).token == "s3cret"
     assert config_from_args(build_parser().parse_args(["serve", "--token", "other"])).token == "other"
+
+
+@pytest.mark.slow  # a subprocess
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_serve_stdin_stops_cleanly_on_a_signal_while_stdin_is_open(sig):
+    # It aborted before ("Fatal Python error: _enter_buffered_busy"): the reader thread sat
+    # inside stdin's buffered reader when the interpreter shut down.
+    proc = start("serve", "--stdin", "--ws", "127.0.0.1:0", stdin=subprocess.PIPE)
+    try:
+        read_stderr_until(proc, r"dam-live serve: listening on")
+        proc.stdin.write(b'{"type": "phonemes", "phonemes": [{"phoneme": "AA", "start": 0.1, "end": 0.3}]}\n')
+        proc.stdin.flush()  # and the pipe stays open: no communicate(), which would close it
+        time.sleep(0.3)
+        proc.send_signal(sig)
+        try:
+            code = proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise AssertionError("the server did not exit after the signal") from None
+        err = proc.stderr.read().decode("utf-8", "replace")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stdin.close()
+    assert code == 0, err
+    assert "Fatal Python error" not in err and "Traceback" not in err

@@ -26,6 +26,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
 import sys
 import threading
 from collections import Counter
@@ -91,27 +92,51 @@ class StdinSource:
         self._thread = threading.Thread(target=self._read, args=(loop,), name="dam-live-stdin", daemon=True)
         self._thread.start()
 
+    def _chunks(self):
+        """The stream's bytes as they come. From the file descriptor with
+        os.read when there is one: a daemon thread blocked inside a buffered
+        reader holds its lock, and the interpreter's shutdown then aborts
+        ("_enter_buffered_busy") on SIGTERM while stdin is still open."""
+        try:
+            fd = self.stream.fileno()
+        except (AttributeError, OSError, ValueError):
+            fd = None
+        while not self._stopped.is_set():
+            chunk = os.read(fd, 65536) if fd is not None else self.stream.read(65536)
+            if not chunk:
+                return
+            yield chunk
+
     def _read(self, loop: asyncio.AbstractEventLoop) -> None:
         limit = self.max_line_bytes
+        pending = b""
+        skipping = False  # inside an over-long line, until its end
         try:
-            while not self._stopped.is_set():
-                line = self.stream.readline(limit + 1)
-                if not line:
-                    break
-                if len(line) > limit and not line.endswith(b"\n"):
-                    # Too long: skip to the end of the line, keep a marker
-                    # the parser rejects as too_large.
-                    while True:
-                        rest = self.stream.readline(limit)
-                        if not rest or rest.endswith(b"\n"):
-                            break
-                    self.oversized += 1
-                else:
-                    line = line.rstrip(b"\r\n")
-                if not line.strip():
-                    continue
-                future = asyncio.run_coroutine_threadsafe(self._queue.put(line), loop)
-                future.result()  # blocks while the queue is full: back-pressure
+            for chunk in self._chunks():
+                pending += chunk
+                while True:
+                    end = pending.find(b"\n")
+                    if end < 0:
+                        if len(pending) > limit:
+                            if not skipping:
+                                # Too long: keep a marker the parser rejects as too_large.
+                                self._put(pending[: limit + 1], loop)
+                                self.oversized += 1
+                            skipping, pending = True, b""
+                        break
+                    line, pending = pending[:end], pending[end + 1 :]
+                    if skipping:
+                        skipping = False
+                        continue
+                    if len(line) > limit:
+                        self._put(line[: limit + 1], loop)
+                        self.oversized += 1
+                        continue
+                    line = line.rstrip(b"\r")
+                    if line.strip():
+                        self._put(line, loop)
+            if pending.strip() and not skipping:
+                self._put(pending.rstrip(b"\r"), loop)  # a last line without a newline
         except (OSError, ValueError, RuntimeError) as error:  # closed stream or loop
             if not self._stopped.is_set():
                 logger.warning("stdin reader stopped: %s", error)
@@ -120,6 +145,10 @@ class StdinSource:
                 asyncio.run_coroutine_threadsafe(self._queue.put(None), loop)
             except RuntimeError:
                 pass
+
+    def _put(self, line: bytes, loop: asyncio.AbstractEventLoop) -> None:
+        future = asyncio.run_coroutine_threadsafe(self._queue.put(line), loop)
+        future.result()  # blocks while the queue is full: back-pressure
 
     async def _consume(self, handler: Handler) -> None:
         while True:
