@@ -174,3 +174,28 @@ def test_flags_over_a_config_file(tmp_path):
 def test_bad_flags_name_the_flag(kwargs, message):
     with pytest.raises(ConfigError, match=message):
         config_from_flags(**kwargs)
+
+
+def test_inputs_beyond_loopback_without_authentication_are_refused_unless_asked_for():
+    # It only warned before: a tokenless public WebSocket, or public OSC input (no token at all).
+    with pytest.raises(ConfigError, match="has no token.*--insecure-public-bind"):
+        config_from_flags(ws="0.0.0.0:8765")
+    with pytest.raises(ConfigError, match="OSC has no authentication"):
+        config_from_flags(osc_in="0.0.0.0:9100")
+    with pytest.raises(ConfigError, match="OSC has no authentication"):
+        config_from_flags(osc_in="0.0.0.0:9100", token="s3cret")  # the token does not cover OSC
+    assert config_from_flags(ws="0.0.0.0:8765", token="s3cret").ws == ("0.0.0.0", 8765)
+    assert config_from_flags(ws="0.0.0.0:8765", insecure_public_bind=True).token is None
+    assert config_from_flags(osc_in="0.0.0.0:9100", insecure_public_bind=True).osc_in == ("0.0.0.0", 9100)
+    assert config_from_flags(ws="127.0.0.1:8765", osc_in="127.0.0.1:9100").token is None  # loopback is fine
+
+
+def test_a_config_file_can_ask_for_a_public_bind(tmp_path):
+    path = tmp_path / "serve.json"
+    path.write_text(json.dumps({"ws": "0.0.0.0:8765", "streams": [{}]}))
+    with pytest.raises(ConfigError, match="has no token"):
+        config_from_flags(config=path)
+    path.write_text(json.dumps({"ws": "0.0.0.0:8765", "insecure_public_bind": True, "streams": [{}]}))
+    assert config_from_flags(config=path).insecure_public_bind
+    with pytest.raises(ConfigError, match="insecure_public_bind"):
+        config_from_dict({"insecure_public_bind": "yes", "streams": [{}]})

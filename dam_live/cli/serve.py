@@ -34,8 +34,10 @@ Outputs for the default stream (more per stream with --config):
   --vrchat HOST:PORT    VRChat avatar parameters FT/v2/... (9000)
   --livelink HOST:PORT  Live Link Face packets for Unreal (11111)
 
-Everything binds 127.0.0.1 unless an address says otherwise; use --token
-when binding beyond loopback. Stop with Ctrl-C (or SIGTERM).
+Everything binds 127.0.0.1 unless an address says otherwise. A WebSocket
+beyond loopback needs --token (or DAM_LIVE_TOKEN), and OSC input beyond
+loopback is refused (it has no authentication), unless you pass
+--insecure-public-bind. Stop with Ctrl-C (or SIGTERM).
 
 examples:
   dam-live serve
@@ -86,6 +88,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="shared secret WebSocket clients must send; other users of this machine can read a command line, "
         "so prefer the environment variable DAM_LIVE_TOKEN (an empty one is an error, not 'no token')",
     )
+    safety.add_argument(
+        "--insecure-public-bind", action="store_true",
+        help="allow a WebSocket beyond 127.0.0.1 without --token, and OSC input beyond 127.0.0.1 (OSC has no "
+        "authentication): anyone who can reach them can drive the avatars. Refused without this flag",
+    )
     safety.add_argument("--max-clients", type=int, help="WebSocket clients at once (default: 8)")
     safety.add_argument("--max-message-bytes", type=int, help="largest inbound message (default: 65536)")
     safety.add_argument("--events-per-second", type=float, help="phoneme events per second per client (default: 200)")
@@ -102,7 +109,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
         limits={"max_clients": args.max_clients, "max_message_bytes": args.max_message_bytes,
                 "events_per_second": args.events_per_second},
         vmc=args.vmc, vrchat=args.vrchat, livelink=args.livelink, vmc_bundled=not args.vmc_unbundled,
-        vrchat_prefix=args.vrchat_prefix,
+        vrchat_prefix=args.vrchat_prefix, insecure_public_bind=args.insecure_public_bind,
     )  # fmt: skip
 
 

@@ -67,6 +67,7 @@ __all__ = [
     "ServeConfig",
     "parse_host_port",
     "is_loopback",
+    "check_exposure",
     "load_config",
     "config_from_dict",
     "outputs_from_flags",
@@ -75,7 +76,7 @@ __all__ = [
 
 OUTPUT_TYPES = ("vmc", "vrchat", "livelink", "ws")
 DEFAULT_PORTS = {"vmc": 39539, "vrchat": 9000, "livelink": 11111, "ws": 8765, "osc_in": 9100}
-_TOP_KEYS = {"fps", "lookahead", "ws", "token", "osc_in", "limits", "streams"}
+_TOP_KEYS = {"fps", "lookahead", "ws", "token", "osc_in", "limits", "streams", "insecure_public_bind"}
 _LIMIT_KEYS = {"max_message_bytes", "max_events", "events_per_second", "messages_per_second", "max_clients"}
 _STREAM_KEYS = {"name", "model", "retarget", "target_prefix", "offset", "gain", "outputs"}
 _OUTPUT_KEYS = {
@@ -165,6 +166,26 @@ class ServeConfig:
     token: str | None = None
     osc_in: tuple[str, int] | None = None
     limits: dict[str, float] = field(default_factory=dict)
+    #: Bind inputs beyond loopback without authentication (``--insecure-public-bind``).
+    insecure_public_bind: bool = False
+
+
+def check_exposure(config: ServeConfig) -> None:
+    """ConfigError when an input would let anyone on the network drive the
+    avatars: a WebSocket beyond loopback without a token, or OSC input (which
+    has no token) beyond loopback, unless ``insecure_public_bind`` says so."""
+    if config.insecure_public_bind:
+        return
+    if config.ws is not None and not is_loopback(config.ws[0]) and config.token is None:
+        raise ConfigError(
+            f"the WebSocket on {config.ws[0]}:{config.ws[1]} has no token: anyone who can reach it could drive the "
+            "avatar. Give --token (or DAM_LIVE_TOKEN), bind 127.0.0.1, or pass --insecure-public-bind if you mean it"
+        )
+    if config.osc_in is not None and not is_loopback(config.osc_in[0]):
+        raise ConfigError(
+            f"OSC input on {config.osc_in[0]}:{config.osc_in[1]}: OSC has no authentication, so anyone who can "
+            "reach it could drive any stream. Bind it to 127.0.0.1, or pass --insecure-public-bind if you mean it"
+        )
 
 
 def _number(value: Any, where: str, *, minimum: float | None = None, maximum: float | None = None,
@@ -233,6 +254,10 @@ def config_from_dict(data: Any, *, where: str = "config", base: Path | None = No
         config.token = _string(data["token"], f"{where}: token")
     if data.get("osc_in") is not None:
         config.osc_in = _address(data["osc_in"], f"{where}: osc_in", DEFAULT_PORTS["osc_in"])
+    if "insecure_public_bind" in data:
+        if not isinstance(data["insecure_public_bind"], bool):
+            raise ConfigError(f"{where}: insecure_public_bind: expected true or false")
+        config.insecure_public_bind = data["insecure_public_bind"]
     limits = data.get("limits", {})
     if not isinstance(limits, dict):
         raise ConfigError(f"{where}: limits must be an object")
@@ -376,6 +401,7 @@ def config_from_flags(
     vmc_bundled: bool = True,
     vrchat_prefix: str = "FT/v2/",
     default_ws: bool = True,
+    insecure_public_bind: bool = False,
 ) -> ServeConfig:
     """The config of a command line: a config file (or one stream) with the flags merged in.
 
@@ -408,6 +434,9 @@ def config_from_flags(
         With no input named (no *ws*, *osc_in* or *stdin*, none in the
         file), serve a WebSocket on 127.0.0.1:8765 (``dam-live serve``;
         ``dam-live say`` has no inputs and passes False).
+    insecure_public_bind : bool, default False
+        Allow inputs beyond loopback without authentication (else
+        :func:`check_exposure` refuses them).
 
     Without a config file, a WebSocket server means the first stream sends
     its frames there (a ``ws`` output).
@@ -456,4 +485,6 @@ def config_from_flags(
     )
     if result.ws is not None and config is None and not any(o.type == "ws" for o in first.outputs):
         first.outputs.append(OutputConfig("ws"))
+    result.insecure_public_bind = result.insecure_public_bind or insecure_public_bind
+    check_exposure(result)
     return result
