@@ -56,6 +56,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--vmc-unbundled", action="store_true", help="one datagram per VMC message (VNyan)")
     parser.add_argument("--vrchat", metavar="HOST:PORT", help="send VRChat avatar parameters here")
     parser.add_argument("--livelink", metavar="HOST:PORT", help="send Live Link Face packets here")
+    parser.add_argument(
+        "--vts", metavar="HOST:PORT", nargs="?", const="127.0.0.1:8001",
+        help="drive VTube Studio's lip inputs (MouthOpen, MouthSmile) through its plugin API "
+        "(default 127.0.0.1:8001; the first time, click Allow in VTube Studio)",
+    )
     parser.add_argument("--ws", metavar="HOST:PORT", help="serve frames on a WebSocket (port 0: any free port)")
     parser.add_argument("--token", help="shared secret for WebSocket clients")
     parser.add_argument(
@@ -107,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_flags(
         stream="say", model=args.model, retarget=args.retarget, gain=args.gain, fps=args.fps,
         lookahead=args.lookahead, ws=args.ws, token=args.token, vmc=args.vmc, vrchat=args.vrchat,
-        livelink=args.livelink, vmc_bundled=not args.vmc_unbundled, default_ws=False,
+        livelink=args.livelink, vts=args.vts, vmc_bundled=not args.vmc_unbundled, default_ws=False,
     )  # fmt: skip
     speech = speak(args.text, voice=args.voice, rate=args.rate)  # before the heavy imports: errors come fast
     if args.wav:

@@ -33,6 +33,7 @@ Outputs for the default stream (more per stream with --config):
   --vmc HOST:PORT       VMC blend shapes (VSeeFace 39540, VNyan, Warudo, 39539)
   --vrchat HOST:PORT    VRChat avatar parameters FT/v2/... (9000)
   --livelink HOST:PORT  Live Link Face packets for Unreal (11111)
+  --vts [HOST:PORT]     VTube Studio's lip inputs through its plugin API (8001)
 
 Everything binds 127.0.0.1 unless an address says otherwise. A WebSocket
 beyond loopback needs --token (or DAM_LIVE_TOKEN), and OSC input beyond
@@ -64,6 +65,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     outputs.add_argument("--vrchat", metavar="HOST:PORT", help="send VRChat avatar parameters here")
     outputs.add_argument("--vrchat-prefix", default="FT/v2/", help='VRChat parameter prefix (default: "FT/v2/")')
     outputs.add_argument("--livelink", metavar="HOST:PORT", help="send Live Link Face packets here")
+    outputs.add_argument(
+        "--vts", metavar="HOST:PORT", nargs="?", const="127.0.0.1:8001",
+        help="drive VTube Studio's lip inputs (MouthOpen, MouthSmile) through its plugin API "
+        "(default 127.0.0.1:8001; the first time, click Allow in VTube Studio)",
+    )
     timing = parser.add_argument_group("timing")
     timing.add_argument("--fps", type=float, help="frames per second (default: 60)")
     timing.add_argument(
@@ -108,7 +114,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
         token=args.token if args.token is not None else os.environ.get("DAM_LIVE_TOKEN"),
         limits={"max_clients": args.max_clients, "max_message_bytes": args.max_message_bytes,
                 "events_per_second": args.events_per_second},
-        vmc=args.vmc, vrchat=args.vrchat, livelink=args.livelink, vmc_bundled=not args.vmc_unbundled,
+        vmc=args.vmc, vrchat=args.vrchat, livelink=args.livelink, vts=args.vts, vmc_bundled=not args.vmc_unbundled,
         vrchat_prefix=args.vrchat_prefix, insecure_public_bind=args.insecure_public_bind,
     )  # fmt: skip
 

@@ -74,8 +74,8 @@ __all__ = [
     "config_from_flags",
 ]
 
-OUTPUT_TYPES = ("vmc", "vrchat", "livelink", "ws")
-DEFAULT_PORTS = {"vmc": 39539, "vrchat": 9000, "livelink": 11111, "ws": 8765, "osc_in": 9100}
+OUTPUT_TYPES = ("vmc", "vrchat", "livelink", "vts", "ws")
+DEFAULT_PORTS = {"vmc": 39539, "vrchat": 9000, "livelink": 11111, "vts": 8001, "ws": 8765, "osc_in": 9100}
 _TOP_KEYS = {"fps", "lookahead", "ws", "token", "osc_in", "limits", "streams", "insecure_public_bind"}
 _LIMIT_KEYS = {"max_message_bytes", "max_events", "events_per_second", "messages_per_second", "max_clients"}
 _STREAM_KEYS = {"name", "model", "retarget", "target_prefix", "offset", "gain", "outputs"}
@@ -83,6 +83,7 @@ _OUTPUT_KEYS = {
     "vmc": {"type", "address", "host", "port", "bundled", "retarget"},
     "vrchat": {"type", "address", "host", "port", "prefix", "retarget"},
     "livelink": {"type", "address", "host", "port", "subject"},
+    "vts": {"type", "address", "host", "port"},
     "ws": {"type"},
 }
 
@@ -361,12 +362,13 @@ def outputs_from_flags(
     vmc: str | None = None,
     vrchat: str | None = None,
     livelink: str | None = None,
+    vts: str | None = None,
     vmc_bundled: bool = True,
     vrchat_prefix: str = "FT/v2/",
 ) -> list[OutputConfig]:
-    """Output configs for the ``--vmc/--vrchat/--livelink HOST:PORT`` flags."""
+    """Output configs for the ``--vmc/--vrchat/--livelink/--vts HOST:PORT`` flags."""
     outputs = []
-    for kind, text in (("vmc", vmc), ("vrchat", vrchat), ("livelink", livelink)):
+    for kind, text in (("vmc", vmc), ("vrchat", vrchat), ("livelink", livelink), ("vts", vts)):
         if text is None:
             continue
         host, port = parse_host_port(text, default_port=DEFAULT_PORTS[kind], what=f"--{kind}")
@@ -398,6 +400,7 @@ def config_from_flags(
     vmc: str | None = None,
     vrchat: str | None = None,
     livelink: str | None = None,
+    vts: str | None = None,
     vmc_bundled: bool = True,
     vrchat_prefix: str = "FT/v2/",
     default_ws: bool = True,
@@ -425,7 +428,7 @@ def config_from_flags(
     limits : dict, optional
         ``max_clients``, ``max_message_bytes``, ``events_per_second``
         (``None`` values are ignored); each must be positive.
-    vmc, vrchat, livelink : str, optional
+    vmc, vrchat, livelink, vts : str, optional
         ``HOST:PORT`` outputs added to the first stream (see
         :func:`outputs_from_flags`).
     vmc_bundled : bool, default True
@@ -480,7 +483,7 @@ def config_from_flags(
     if default_ws and result.ws is None and not stdin and result.osc_in is None:
         result.ws = ("127.0.0.1", DEFAULT_PORTS["ws"])  # a server needs some input
     first.outputs.extend(
-        outputs_from_flags(vmc=vmc, vrchat=vrchat, livelink=livelink, vmc_bundled=vmc_bundled,
+        outputs_from_flags(vmc=vmc, vrchat=vrchat, livelink=livelink, vts=vts, vmc_bundled=vmc_bundled,
                            vrchat_prefix=vrchat_prefix)
     )
     if result.ws is not None and config is None and not any(o.type == "ws" for o in first.outputs):

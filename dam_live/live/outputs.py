@@ -60,6 +60,8 @@ from ..wire.frames import (
 from ..wire.livelink import LIVELINK_PORT, LiveLinkEncoder
 from ..wire.vmc import DEFAULT_MAX_DATAGRAM, MARIONETTE_PORT, VmcBlendEncoder, shared_encoder
 from ..wire.vrchat import DEFAULT_PARAMETER_PREFIX, VRCHAT_RECEIVE_PORT, VRChatParameterEncoder
+from ..wire.vts import DEFAULT_PORT as VTS_PORT
+from ..wire.vts import mouth_parameters
 
 __all__ = [
     "Datagrams",
@@ -73,6 +75,8 @@ __all__ = [
     "VmcOutput",
     "VRChatOutput",
     "LiveLinkOutput",
+    "VtsParams",
+    "VtsOutput",
     "WebSocketOutput",
     "ConsoleOutput",
 ]
@@ -359,6 +363,37 @@ class LiveLinkOutput(UdpOutput):
         if shift is None:
             shift = self._shift[stream] = float(math.ceil(-t)) if t < 0 else 0.0
         return Datagrams(stream, [self._encoders[stream].encode(values, t=max(t + shift, 0.0))])
+
+
+class VtsParams(NamedTuple):
+    """The lip inputs for one VTube Studio instance (``--vts``)."""
+
+    stream: str
+    values: dict
+
+
+class VtsOutput(_OutputBase):
+    """VTube Studio's lip inputs (``MouthOpen``, ``MouthSmile``) from the
+    ARKit channels (:func:`dam_live.wire.vts.mouth_parameters`); the server
+    hands them to a :class:`~dam_live.live.vts.VtsClient`.
+
+    Parameters
+    ----------
+    host, port : VTube Studio's plugin API (default 127.0.0.1:8001)
+    """
+
+    kind = "vts"
+    target = "arkit"
+
+    def __init__(self, *, host: str = "127.0.0.1", port: int = VTS_PORT) -> None:
+        self.host, self.port = host, int(port)
+        self._names: dict[str, tuple[str, ...]] = {}
+
+    def bind(self, stream: str, names: Sequence[str]) -> None:
+        self._names[stream] = tuple(names)
+
+    def send(self, stream: str, t: float, seq: int, values: np.ndarray) -> VtsParams:
+        return VtsParams(stream, mouth_parameters(self._names[stream], values))
 
 
 # -- WebSocket -----------------------------------------------------------------

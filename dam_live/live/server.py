@@ -60,6 +60,8 @@ from .outputs import (
     UdpOutput,
     VmcOutput,
     VRChatOutput,
+    VtsOutput,
+    VtsParams,
     WebSocketOutput,
     WsChannels,
     WsFrame,
@@ -67,6 +69,7 @@ from .outputs import (
 )
 from .runner import DEFAULT_LOOKAHEAD, LiveRunner, StreamSpec, TickFrames
 from .udp import UdpSender
+from .vts import TokenStore, VtsClient
 from .websocket import FrameServer
 
 __all__ = ["LiveServer", "build_server", "build_stream_specs", "build_output", "make_frame_server"]
@@ -150,6 +153,9 @@ class LiveServer:
         self.ws_outputs = [o for o in outputs if isinstance(o, WebSocketOutput)]
         self._udp_outputs = [o for o in outputs if isinstance(o, UdpOutput)]
         self._udp: dict[tuple[Any, str], Any] = {}
+        #: One VTube Studio connection per VtsOutput, opened at its first frame.
+        self._vts: dict[Any, VtsClient] = {}
+        self.vts_tokens: TokenStore | None = None  # default: the per-user file
         self._senders_of: dict[Any, list] = {}
         runner.transport_stats = self.transport_stats
         self._stopping = False
@@ -209,6 +215,12 @@ class LiveServer:
                 elif kind is TextLine:
                     (self.text_out or sys.stdout).write(payload.text + "\n")
                     wrote = True
+                elif kind is VtsParams:
+                    client = self._vts.get(output)
+                    if client is None:
+                        client = self._vts[output] = VtsClient(host=output.host, port=output.port,
+                                                               tokens=self.vts_tokens)
+                    client.update(payload.values)
                 else:
                     raise TypeError(f"no transport for {kind.__name__} payloads")
             except Exception as error:  # one failing output must not stop the others
@@ -266,6 +278,8 @@ class LiveServer:
         UDP senders' (summed) or the WebSocket server's."""
         if isinstance(output, WebSocketOutput):
             return dict(self.ws.stats()) if self.ws is not None else {}
+        if isinstance(output, VtsOutput):
+            return self._vts[output].snapshot() if output in self._vts else {}
         senders = self._senders_of.get(output)
         return _sum_stats(s.stats() for s in senders) if senders else {}
 
@@ -345,6 +359,8 @@ class LiveServer:
             await self.ws.stop()
         for sender in self._udp.values():
             sender.close()
+        for client in self._vts.values():
+            await client.close()
 
     async def __aenter__(self) -> "LiveServer":
         await self.start()
@@ -399,6 +415,8 @@ def build_output(config: OutputConfig, *, fps: float = DEFAULT_FPS) -> Any:
                             target=options.get("retarget", "vrchat"))
     if config.type == "livelink":
         return LiveLinkOutput(host=config.host, port=config.port, subject=options.get("subject"), fps=int(round(fps)))
+    if config.type == "vts":
+        return VtsOutput(host=config.host, port=config.port)
     return WebSocketOutput()
 
 
