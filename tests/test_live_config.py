@@ -199,3 +199,14 @@ def test_a_config_file_can_ask_for_a_public_bind(tmp_path):
     assert config_from_flags(config=path).insecure_public_bind
     with pytest.raises(ConfigError, match="insecure_public_bind"):
         config_from_dict({"insecure_public_bind": "yes", "streams": [{}]})
+
+
+def test_vts_flags_and_config_entries():
+    (vts,) = config_from_flags(vts="127.0.0.1:8001").streams[0].outputs[:1]
+    assert (vts.type, vts.host, vts.port) == ("vts", "127.0.0.1", 8001)
+    (auto,) = config_from_flags(vts="auto").streams[0].outputs[:1]
+    assert auto.type == "vts" and auto.options == {"discover": True}
+    config = config_from_dict({"streams": [{"outputs": [{"type": "vts", "address": "127.0.0.1:8002"}]}]})
+    assert config.streams[0].outputs[0].port == 8002
+    with pytest.raises(ConfigError, match="discover"):
+        config_from_dict({"streams": [{"outputs": [{"type": "vts", "discover": "yes"}]}]})

@@ -173,3 +173,41 @@ def test_serve_drives_vts_lip_inputs_from_phonemes(tmp_path):
     assert min(opened) < 0.1 and max(opened) > 0.3 and double.token_requests == 1
     assert set(double.injections[-1][1]) == {"MouthOpen", "MouthSmile"}
     assert (tmp_path / "dam_live" / "vts_tokens.json").is_file()  # the per-user config file
+
+
+def test_the_port_comes_from_vts_udp_announcement(tmp_path):
+    import json
+    import socket
+
+    async def scenario():
+        double = VtsDouble()
+        await double.start()
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", 0))
+        listen_port = probe.getsockname()[1]  # a free UDP port standing in for 47779
+        probe.close()
+        client = VtsClient(port=None, discovery_port=listen_port, tokens=TokenStore(tmp_path / "t.json"),
+                           backoff=(0.05, 0.2))
+        announce = json.dumps({"apiName": "VTubeStudioPublicAPI", "apiVersion": "1.0", "timestamp": 1,
+                               "messageType": "VTubeStudioAPIStateBroadcast", "requestID": "VTubeStudioAPIStateBroadcast",
+                               "data": {"active": True, "port": double.port, "instanceID": "x",
+                                        "windowTitle": "VTube Studio"}}).encode()
+        sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+        async def broadcast():
+            while True:
+                sender.sendto(announce, ("127.0.0.1", listen_port))
+                await asyncio.sleep(0.1)
+
+        task = asyncio.create_task(broadcast())
+        try:
+            client.update({"MouthOpen": 0.5})
+            await _until(lambda: double.injections)
+            assert client.port == double.port
+        finally:
+            task.cancel()
+            sender.close()
+            await client.close()
+            await double.stop()
+
+    asyncio.run(scenario())

@@ -59,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--vts", metavar="HOST:PORT", nargs="?", const="127.0.0.1:8001",
         help="drive VTube Studio's lip inputs (MouthOpen, MouthSmile) through its plugin API "
-        "(default 127.0.0.1:8001; the first time, click Allow in VTube Studio)",
+        "(default 127.0.0.1:8001; 'auto': the port it announces on UDP; the first time, click Allow in VTube Studio)",
     )
     parser.add_argument("--ws", metavar="HOST:PORT", help="serve frames on a WebSocket (port 0: any free port)")
     parser.add_argument("--token", help="shared secret for WebSocket clients")

@@ -68,7 +68,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     outputs.add_argument(
         "--vts", metavar="HOST:PORT", nargs="?", const="127.0.0.1:8001",
         help="drive VTube Studio's lip inputs (MouthOpen, MouthSmile) through its plugin API "
-        "(default 127.0.0.1:8001; the first time, click Allow in VTube Studio)",
+        "(default 127.0.0.1:8001; 'auto': the port it announces on UDP; the first time, click Allow in VTube Studio)",
     )
     timing = parser.add_argument_group("timing")
     timing.add_argument("--fps", type=float, help="frames per second (default: 60)")

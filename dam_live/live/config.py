@@ -83,7 +83,7 @@ _OUTPUT_KEYS = {
     "vmc": {"type", "address", "host", "port", "bundled", "retarget"},
     "vrchat": {"type", "address", "host", "port", "prefix", "retarget"},
     "livelink": {"type", "address", "host", "port", "subject"},
-    "vts": {"type", "address", "host", "port"},
+    "vts": {"type", "address", "host", "port", "discover"},
     "ws": {"type"},
 }
 
@@ -327,7 +327,7 @@ def _output(item: Any, at: str, base: Path | None) -> OutputConfig:
             )
         if out.port == 0:
             raise ConfigError(f"{at}: an output needs a destination port (not 0)")
-    for key in ("bundled",):
+    for key in ("bundled", "discover"):
         if key in item:
             if not isinstance(item[key], bool):
                 raise ConfigError(f"{at}.{key}: expected true or false")
@@ -370,6 +370,9 @@ def outputs_from_flags(
     outputs = []
     for kind, text in (("vmc", vmc), ("vrchat", vrchat), ("livelink", livelink), ("vts", vts)):
         if text is None:
+            continue
+        if kind == "vts" and text.strip().lower() == "auto":  # the port from VTube Studio's UDP announcement
+            outputs.append(OutputConfig("vts", "127.0.0.1", 0, {"discover": True}))
             continue
         host, port = parse_host_port(text, default_port=DEFAULT_PORTS[kind], what=f"--{kind}")
         if port == 0:

@@ -379,14 +379,15 @@ class VtsOutput(_OutputBase):
 
     Parameters
     ----------
-    host, port : VTube Studio's plugin API (default 127.0.0.1:8001)
+    host, port : VTube Studio's plugin API (default 127.0.0.1:8001; port
+        None: from its UDP announcement)
     """
 
     kind = "vts"
     target = "arkit"
 
-    def __init__(self, *, host: str = "127.0.0.1", port: int = VTS_PORT) -> None:
-        self.host, self.port = host, int(port)
+    def __init__(self, *, host: str = "127.0.0.1", port: int | None = VTS_PORT) -> None:
+        self.host, self.port = host, None if port is None else int(port)
         self._names: dict[str, tuple[str, ...]] = {}
 
     def bind(self, stream: str, names: Sequence[str]) -> None:

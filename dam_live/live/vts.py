@@ -28,7 +28,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 from ..errors import DamLiveError, ProtocolError
 from ..wire import vts as wire
 
-__all__ = ["TokenStore", "VtsClient", "default_token_path"]
+__all__ = ["TokenStore", "VtsClient", "default_token_path", "discover_port"]
 
 logger = logging.getLogger(__name__)
 
@@ -75,6 +75,33 @@ class TokenStore:
         self.put(key, None)
 
 
+async def discover_port(*, listen_port: int = wire.DISCOVERY_PORT, timeout: float = 3.0) -> int | None:
+    """The API port VTube Studio announces on UDP (every two seconds), or None
+    if no announcement comes within *timeout* seconds."""
+    loop = asyncio.get_running_loop()
+    found: asyncio.Future = loop.create_future()
+
+    class Listener(asyncio.DatagramProtocol):
+        def datagram_received(self, data: bytes, addr) -> None:
+            port = wire.decode_discovery(data)
+            if port is not None and not found.done():
+                found.set_result(port)
+
+    try:
+        transport, _ = await loop.create_datagram_endpoint(
+            Listener, local_addr=("0.0.0.0", listen_port), reuse_port=hasattr(__import__("socket"), "SO_REUSEPORT"),
+        )
+    except OSError as error:
+        logger.warning("VTube Studio discovery: cannot listen on UDP %d (%s)", listen_port, error.strerror or error)
+        return None
+    try:
+        return await asyncio.wait_for(found, timeout)
+    except TimeoutError:
+        return None
+    finally:
+        transport.close()
+
+
 class _Reauthenticate(Exception):
     """VTube Studio dropped the session or revoked the plugin."""
 
@@ -84,7 +111,9 @@ class VtsClient:
 
     Parameters
     ----------
-    host, port : VTube Studio's API address (default 127.0.0.1:8001)
+    host, port : VTube Studio's API address (default 127.0.0.1:8001); port
+        None: found from VTube Studio's UDP announcement (:func:`discover_port`)
+        before each connection, else 8001
     tokens : TokenStore, optional (default: the per-user file)
     rate : float, default 30.0
         Most injections per second.
@@ -101,8 +130,9 @@ class VtsClient:
         self,
         *,
         host: str = "127.0.0.1",
-        port: int = wire.DEFAULT_PORT,
+        port: int | None = wire.DEFAULT_PORT,
         tokens: TokenStore | None = None,
+        discovery_port: int = wire.DISCOVERY_PORT,
         rate: float = 30.0,
         keepalive: float = 0.5,
         backoff: tuple[float, float] = (0.5, 10.0),
@@ -111,7 +141,9 @@ class VtsClient:
     ) -> None:
         if not (rate > 0 and keepalive > 0 and 0 < backoff[0] <= backoff[1]):
             raise DamLiveError("VtsClient: rate, keepalive and backoff must be positive")
-        self.host, self.port = host, int(port)
+        self.host, self.discover = host, port is None
+        self.port = wire.DEFAULT_PORT if port is None else int(port)
+        self.discovery_port = discovery_port
         self.key = f"{host}:{self.port}"
         self.tokens = tokens if tokens is not None else TokenStore()
         self.rate, self.keepalive, self.backoff = float(rate), float(keepalive), backoff
@@ -153,6 +185,11 @@ class VtsClient:
     async def _run(self) -> None:
         delay = self.backoff[0]
         while not self._closed:
+            if self.discover:
+                announced = await discover_port(listen_port=self.discovery_port, timeout=2.5)
+                if announced is not None and announced != self.port:
+                    self.port, self.key = announced, f"{self.host}:{announced}"
+                    logger.info("VTube Studio announces its API on port %d", announced)
             try:
                 async with connect(f"ws://{self.host}:{self.port}", open_timeout=5, max_size=2**20,
                                    ping_interval=None) as ws:
