@@ -373,3 +373,41 @@ def test_configuration_errors():
         FrameServer(token="")
     with pytest.raises(ConfigError):
         FrameServer(inbound_rate=0)
+
+
+def test_a_server_stop_closes_clients_with_1001_going_away():
+    # The close code PROTOCOL.md documents for a server that stops.
+    async def scenario():
+        server = FrameServer(host="127.0.0.1", port=0)
+        await server.start()
+        async with connect(f"ws://127.0.0.1:{server.port}/") as ws:
+            await ws.recv()  # welcome
+            await server.stop()
+            with pytest.raises(ConnectionClosed):
+                while True:
+                    await ws.recv()
+            return ws.close_code
+
+    assert asyncio.run(scenario()) == 1001
+
+
+def test_a_bad_format_is_answered_and_the_client_is_still_welcomed_as_documented():
+    async def scenario():
+        server = FrameServer(host="127.0.0.1", port=0)
+        await server.start()
+        try:
+            async with connect(f"ws://127.0.0.1:{server.port}/?format=xml") as ws:
+                first = json.loads(await ws.recv())
+                second = json.loads(await ws.recv())
+                await ws.send(json.dumps({"type": "hello", "format": "yaml"}))
+                third = json.loads(await ws.recv())
+                fourth = json.loads(await ws.recv())
+        finally:
+            await server.stop()
+        return first, second, third, fourth
+
+    first, second, third, fourth = asyncio.run(scenario())
+    assert (first["type"], first["code"]) == ("error", "bad_format")
+    assert second == {"type": "welcome", "client": second["client"], "format": "json"}
+    assert (third["type"], third["code"]) == ("error", "bad_format")
+    assert fourth["type"] == "welcome" and fourth["format"] == "json"
