@@ -313,3 +313,20 @@ def test_transport_checks_pass_messages_on_and_take_hello_as_sent():
     assert check_transport_message('{"type":"hello","token":"t","format":"binary","id":3}') == HelloMessage("t", "binary")
     assert check_transport_message('{"type":"hello","token":5,"format":7}') == HelloMessage(5, 7)  # checked by the transport
     assert check_transport_message('{"type":"hello","pad":"' + "x" * 100 + '"}', max_bytes=None) == HelloMessage(None)
+
+
+_nested = st.recursive(st.none() | st.booleans() | st.integers() | st.text(max_size=5),
+                       lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner, max_size=3),
+                       max_leaves=20)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.one_of(st.binary(max_size=300), st.text(max_size=300), _nested.map(json.dumps),
+                 st.integers(1, 40000).map(lambda n: "[" * n + "]" * n)))
+def test_fuzz_the_transport_check_only_ever_raises_the_protocol_error(data):
+    # The WebSocket's own first look at every message (the hello check) let a
+    # RecursionError out before; it may only pass a message on or answer it.
+    try:
+        check_transport_message(data)
+    except ProtocolError as error:
+        assert error.code in ("binary_not_accepted", "too_large", "bad_json", "bad_message")
