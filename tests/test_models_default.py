@@ -197,3 +197,19 @@ def test_an_interrupt_fades_to_rest_without_a_jump_and_speech_resumes():
     jaw = _channel("JawOpen")
     assert frames[(times > 1.6) & (times < 1.8), jaw].max() > _silence_pose()[jaw] + 0.1
     assert np.abs(frames[-1] - MODEL.rest_pose).max() <= 1e-3  # at rest again once its tails have ended
+
+
+def test_late_means_frames_already_shown_would_have_changed():
+    # With the previous model (reaching 2.55 s back) every event was acked late, even 2 s
+    # ahead; this one reaches back only its lookahead, so "late" says something again.
+    stream = StreamingEvaluator(MODEL)
+    stream.frame(10.0)
+    stream.push(PhonemeEvent("AA", 12.0, 12.2))  # 2 s ahead
+    stream.push(PhonemeEvent("B", 12.2, 12.3))
+    assert stream.stats["late"] == 0
+    stream.frame(12.15)  # now the mouth shows AA
+    stream.push(PhonemeEvent("IY", 12.3, 12.5))  # arrives 0.15 s ahead, more than the lookahead: not late
+    assert stream.stats["late"] == 0
+    stream.frame(12.45)
+    stream.push(PhonemeEvent("M", 12.5, 12.6))  # 0.05 s ahead: frames it shapes were already shown
+    assert stream.stats["late"] == 1
