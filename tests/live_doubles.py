@@ -5,11 +5,13 @@
   records what the driver hands it;
 - :func:`forbid_sockets`: makes opening a socket fail the test (the runner
   core and the speaker are sans-I/O);
-- :func:`write_two_stream_config`: a serve config file of two streams.
+- :func:`write_two_stream_config`: a serve config file of two streams;
+- :func:`wait_until`: poll a condition in a running event loop.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import socket
 
@@ -108,3 +110,12 @@ def write_two_stream_config(folder, **top):
     path = folder / "serve.json"
     path.write_text(json.dumps(data))
     return path
+
+
+async def wait_until(predicate, timeout: float = 3.0) -> None:
+    """Return once *predicate()* is true; AssertionError after *timeout* seconds."""
+    deadline = asyncio.get_running_loop().time() + timeout
+    while not predicate():
+        if asyncio.get_running_loop().time() > deadline:
+            raise AssertionError("timed out waiting")
+        await asyncio.sleep(0.01)

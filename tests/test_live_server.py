@@ -39,7 +39,7 @@ from dam_live.wire.frames import decode_audio_message, decode_binary_frame
 from dam_live.wire.livelink import decode_livelink
 from dam_live.wire.osc import decode_packet
 from dam_live.wire.vmc import encode_blend_frame
-from live_doubles import FPS, RecordingServer, batch, forbid_sockets, write_two_stream_config
+from live_doubles import FPS, RecordingServer, batch, forbid_sockets, wait_until, write_two_stream_config
 
 
 
@@ -255,14 +255,6 @@ class OscVmcReceiver:
         self.server.server_close()
 
 
-async def wait_for(predicate, timeout: float = 3.0) -> None:
-    deadline = asyncio.get_running_loop().time() + timeout
-    while not predicate():
-        if asyncio.get_running_loop().time() > deadline:
-            raise AssertionError("timed out waiting")
-        await asyncio.sleep(0.01)
-
-
 async def next_frame(client, timeout: float = 3.0) -> dict:
     while True:
         message = json.loads(await asyncio.wait_for(client.recv(), timeout))
@@ -305,7 +297,7 @@ def test_manual_clock_server_drives_ws_vmc_vrchat_livelink_peers(model):
                 for k in range(1, 46):  # tick 0 went out before the client connected
                     clock.set(50.0 + k / FPS)
                     frames.append(await next_frame(client))
-                await wait_for(lambda: vmc.applies >= 45 and len(vrchat.datagrams) >= 45 * 5 and len(livelink.datagrams) >= 45)
+                await wait_until(lambda: vmc.applies >= 45 and len(vrchat.datagrams) >= 45 * 5 and len(livelink.datagrams) >= 45)
         finally:
             server.stop()
             await task
@@ -469,11 +461,11 @@ def test_osc_and_stdin_sources_feed_the_runner(model):
         client.send_message("/dam/teleport", [1])
         client._sock.sendto(b"\x01\x02 not osc", ("127.0.0.1", osc.port))
         await asyncio.wait_for(eof.wait(), 5)
-        await wait_for(lambda: osc.datagrams >= 6)
+        await wait_until(lambda: osc.datagrams >= 6)
         task = asyncio.create_task(server.run())
         for k in range(40):
             clock.set(k / FPS)
-            await wait_for(lambda k=k: runner.clock.last_index >= k)
+            await wait_until(lambda k=k: runner.clock.last_index >= k)
         server.stop()
         await task
         await server.close()

@@ -9,17 +9,14 @@ import stat
 import pytest
 
 from dam_live.live.vts import TokenStore, VtsClient
+from live_doubles import wait_until
 from vts_double import VtsDouble
 
 pytestmark = pytest.mark.network
 
 
 async def _until(condition, timeout: float = 10.0) -> None:
-    deadline = asyncio.get_running_loop().time() + timeout
-    while not condition():
-        if asyncio.get_running_loop().time() > deadline:
-            raise AssertionError("timed out")
-        await asyncio.sleep(0.02)
+    await wait_until(condition, timeout)
 
 
 def _client(double, tmp_path, **kwargs) -> VtsClient:

@@ -1126,7 +1126,8 @@ def fit_dam(
             validation, chosen, duration_cap=s["duration_cap"], duration_exponent=float(s["duration_exponent"]),
             min_duration=float(s["min_duration"]),
         )
-        held_out = _Problem(held, *_first(held.classes_of(table, lead)), len(classes), s, hold)
+        held_cls, held_frame_cls = held.classes_of(table, lead)
+        held_out = _Problem(held, held_cls, len(classes), s, hold, held_frame_cls)
     validation_info = None
     if s["refine"]:
         if held_out is not None:
@@ -1215,10 +1216,6 @@ def fit_dam(
     meta["training"] = {**dict(meta.get("training", {})), **info}
     model = model.replace(metadata=meta)
     return FitResult(model, history, rounds, converged, train_rmse, seconds, info)
-
-
-def _first(pair: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray]:
-    return (pair[0],)
 
 
 def _copy_class(d: Dominance, k: int) -> Dominance:
