@@ -14,6 +14,9 @@ This is where the event policy lives, shared by the offline path
 - An instance's centre is shifted earlier by the model's ``lead``; its span
   duration is :meth:`DamModel.span_duration` of its duration
   (``min(duration, model.duration_cap)`` unless the model says otherwise).
+- The silences before an utterance's first speech (:func:`leading_silences`)
+  take the model's leading-silence class; the streaming evaluator applies
+  the same rule as events arrive.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from .events import PhonemeEvent
 from .model import DamModel
 from .phonemes import SILENCE, canonical
 
-__all__ = ["Instances", "instances_from_events", "GAP_TOLERANCE", "OVERLAP_TOLERANCE"]
+__all__ = ["Instances", "instances_from_events", "leading_silences", "GAP_TOLERANCE", "OVERLAP_TOLERANCE"]
 
 #: Gaps up to this many seconds between events are closed, not filled.
 GAP_TOLERANCE = 1e-3
@@ -101,6 +104,12 @@ def resolve_segments(
     return segments, counters
 
 
+def leading_silences(segments: Sequence[tuple[str, float, float]]) -> np.ndarray:
+    """bool [shape=(N,)]: the segments before the first speech (all silences)."""
+    speech = next((i for i, (phoneme, _, _) in enumerate(segments) if phoneme != SILENCE), len(segments))
+    return np.arange(len(segments)) < speech
+
+
 def instances_from_segments(model: DamModel, segments: Sequence[tuple[str, float, float]]) -> Instances:
     """Instance arrays for resolved (phoneme, start, end) segments.
 
@@ -110,13 +119,9 @@ def instances_from_segments(model: DamModel, segments: Sequence[tuple[str, float
     cls = np.empty(n, np.int32)
     start = np.empty(n)
     end = np.empty(n)
-    spoken = False
+    leading = leading_silences(segments)
     for i, (phoneme, s, e) in enumerate(segments):
-        if phoneme == SILENCE and not spoken:
-            cls[i] = model.lead_class
-        else:
-            cls[i] = model.class_of(phoneme)
-            spoken = spoken or phoneme != SILENCE
+        cls[i] = model.lead_class if leading[i] else model.class_of(phoneme)
         start[i], end[i] = s, e
     dur = end - start
     mu = 0.5 * (start + end) - model.lead

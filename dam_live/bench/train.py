@@ -126,16 +126,13 @@ def measure_training_speed(
 
 
 def _cohen_massaro_start(utterances, channels, settings, quick: bool) -> tuple[Any, float]:
-    """The Cohen-Massaro a recipe starts from, fitted as ``dam-live train --start cohen-massaro`` fits it, and its seconds."""
+    """The Cohen-Massaro a recipe starts from, fitted as ``dam-live train --start cohen-massaro`` fits it
+    (DAM's channels and classes, by the same rule), and its seconds."""
     from ..train.baselines import fit_cohen_massaro
-    from ..train.channels import resolve_channels
-    from ..train.fit import choose_classes, common_channels, pack_utterances
 
-    chosen = resolve_channels(channels, common_channels(utterances))
-    classes, fallbacks, _ = choose_classes(pack_utterances(utterances, chosen), min_frames=settings["min_frames"])
     limits = dict(QUICK_COHEN_MASSARO) if quick else {}
     started = time.perf_counter()
-    cm = fit_cohen_massaro(utterances, channels=chosen, classes=classes, fallbacks=fallbacks, **limits)
+    cm = fit_cohen_massaro(utterances, channels=channels, min_frames=settings["min_frames"], **limits)
     return cm, time.perf_counter() - started
 
 

@@ -19,6 +19,7 @@ import asyncio
 import json
 import logging
 import os
+import socket
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -89,7 +90,7 @@ async def discover_port(*, listen_port: int = wire.DISCOVERY_PORT, timeout: floa
 
     try:
         transport, _ = await loop.create_datagram_endpoint(
-            Listener, local_addr=("0.0.0.0", listen_port), reuse_port=hasattr(__import__("socket"), "SO_REUSEPORT"),
+            Listener, local_addr=("0.0.0.0", listen_port), reuse_port=hasattr(socket, "SO_REUSEPORT"),
         )
     except OSError as error:
         logger.warning("VTube Studio discovery: cannot listen on UDP %d (%s)", listen_port, error.strerror or error)

@@ -44,7 +44,7 @@ from ..io.capture import Utterance
 from ..kernels.baselines import train_cm_channel, train_cm_loss, train_mmm_loss
 from ..model import default_fallbacks
 from .channels import resolve_channels
-from .fit import Packed, choose_classes, class_table, common_channels, pack_utterances
+from .fit import Packed, choose_classes, class_table, common_channels, pack_utterances, search_stalled
 from .split import validation_split
 
 # scipy and tqdm (the optional "train" extra) are imported where they are
@@ -65,8 +65,6 @@ __all__ = [
 
 #: Reference duration of the MMM duration weighting (seconds).
 MMM_REFERENCE_DURATION = 0.1
-#: Iterations over which the relative decrease must stay below the tolerance (as DAM's fit).
-_PATIENCE = 3
 
 
 @dataclass(frozen=True)
@@ -354,9 +352,7 @@ def _search(function, x0, bounds, limit, tolerance, minimize, bar) -> tuple[np.n
     def callback(intermediate_result) -> None:  # the name makes scipy pass the OptimizeResult
         local.append(float(intermediate_result.fun))
         bar.update(1)
-        if len(local) > _PATIENCE and local[-1 - _PATIENCE] - local[-1] <= (
-            _PATIENCE * tolerance * local[-1 - _PATIENCE]
-        ):
+        if search_stalled(local, tolerance):
             raise StopIteration
 
     result = minimize(
@@ -452,9 +448,7 @@ def _mmm_refine(packed, labels, weights, means, precision, smoothing, order, ite
 
     def callback(intermediate_result) -> None:  # the name makes scipy pass the OptimizeResult
         history.append(float(intermediate_result.fun))
-        if len(history) > _PATIENCE and history[-1 - _PATIENCE] - history[-1] <= (
-            _PATIENCE * tolerance * history[-1 - _PATIENCE]
-        ):
+        if search_stalled(history, tolerance):
             raise StopIteration
 
     result = minimize(

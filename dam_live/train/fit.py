@@ -48,7 +48,7 @@ from ..io.capture import Utterance
 from ..kernels.training import cholesky_solve, train_dam_gram, train_dam_loss
 from ..model import LEAD_SILENCE, OUTPUT_FORMS, DamModel, default_fallbacks
 from ..phonemes import PHONEMES, SILENCE
-from ..timeline import instances_from_segments, resolve_segments
+from ..timeline import instances_from_segments, leading_silences, resolve_segments
 from .channels import resolve_channels
 
 # scipy and tqdm (the optional "train" extra) are imported where they are
@@ -279,9 +279,7 @@ def pack_utterances(
         counts.append(len(segments))
         frame_phoneme.append(instances.cls[index])
         frame_duration.append((ends - starts)[index])
-        speech = [i for i, (p, _, _) in enumerate(segments) if p != SILENCE]
-        first_speech = speech[0] if speech else len(segments)
-        lead = np.arange(len(segments)) < first_speech  # segments before the first speech are silences
+        lead = leading_silences(segments)
         leading.append(lead[order])
         frame_leading.append(lead[index])
         frame_since.append(t - starts[index])
@@ -374,7 +372,7 @@ def fit_settings(model: DamModel) -> dict[str, Any]:
             duration_cap=model.duration_cap, epsilon=model.epsilon, hold_ends=model.hold_ends,
             dominance=model.dominance, taper=model.taper, duration_exponent=model.duration_exponent,
             anticipation_limit=model.anticipation_limit, min_duration=model.min_duration, plateau=model.plateau,
-            silence_hold=model.silence_hold,
+            silence_hold=model.silence_hold, lead_silence=LEAD_SILENCE in model.classes,
         )
     for key in ("sigma_bounds", "lead_bounds", "weight_bounds", "power_bounds", "offset_bounds"):
         settings[key] = tuple(settings[key])
@@ -474,8 +472,8 @@ class Dominance(NamedTuple):
 class _Problem:
     """The packed data plus the fixed settings of one fit."""
 
-    def __init__(self, packed: Packed, cls: np.ndarray, n_classes: int, s: Mapping[str, Any],
-                 hold: np.ndarray | None = None, frame_cls: np.ndarray | None = None) -> None:
+    def __init__(self, packed: Packed, cls: np.ndarray, frame_cls: np.ndarray, n_classes: int,
+                 s: Mapping[str, Any], hold: np.ndarray | None = None) -> None:
         self.p = packed
         self.hold = np.zeros(n_classes) if hold is None else np.asarray(hold, np.float64)
         self.cls = np.ascontiguousarray(cls, np.int32)
@@ -501,7 +499,7 @@ class _Problem:
         # targets), and its normal-equation terms, made once for every animeme step.
         self.prior = None
         if s["pose_prior"] > 0:
-            rows, poses = _pose_prior_rows(self.K, self.M, _class_poses(packed, self.cls, n_classes, frame_cls))
+            rows, poses = _pose_prior_rows(self.K, self.M, _class_poses(packed, frame_cls, n_classes))
             lam = float(s["pose_prior"])
             self.prior = (rows, poses, lam * rows.T @ rows, lam * rows.T @ poses)
         self.fixed_rest = None
@@ -520,8 +518,7 @@ class _Problem:
                 settled = silent & ~packed.frame_leading & (packed.frame_since >= hold)
                 if np.any(settled):
                     silent = settled
-                    after = np.flatnonzero((packed.phoneme == _PHONEME_INDEX["sil"]) & ~packed.leading)
-                    silence = int(self.cls[after[0]])
+                    silence = int(np.flatnonzero(self.hold > 0)[0])  # the class holding it: sil
                     self.frozen[1 + silence * (self.M + 1)] = True  # A_sil(0) = 0: it rests at rest
             self.fixed_rest = packed.targets[silent].mean(axis=0)
 
@@ -615,16 +612,10 @@ def _pose_prior_rows(K: int, M: int, poses: np.ndarray) -> tuple[np.ndarray, np.
     return rows, targets
 
 
-def _class_poses(packed: Packed, cls: np.ndarray, n_classes: int, frame_cls: np.ndarray | None = None) -> np.ndarray:
-    """Mean recorded pose [shape=(K, C)] of the frames of each class (the mean
-    of all frames for a class with none); *frame_cls* gives each frame's class,
-    else it follows the instances' phoneme -> class map."""
-    if frame_cls is not None:
-        frame_class = np.asarray(frame_cls, np.int64)
-    else:
-        table = np.full(len(PHONEMES), -1, np.int64)
-        table[packed.phoneme] = cls  # phoneme -> class, as the instances map them
-        frame_class = table[packed.frame_phoneme]
+def _class_poses(packed: Packed, frame_cls: np.ndarray, n_classes: int) -> np.ndarray:
+    """Mean recorded pose [shape=(K, C)] of the frames of each class (*frame_cls*:
+    each frame's class), the mean of all frames for a class with none."""
+    frame_class = np.asarray(frame_cls, np.int64)
     sums = np.zeros((n_classes, packed.targets.shape[1]))
     np.add.at(sums, frame_class, packed.targets)
     counts = np.bincount(frame_class, minlength=n_classes)[:, None]
@@ -641,6 +632,16 @@ def _limits(spans: "_Spans") -> tuple[np.ndarray, np.ndarray]:
 _LEAD_UNIT = 0.1
 #: Iterations over which the relative decrease must stay below the tolerance.
 _PATIENCE = 3
+
+
+def search_stalled(history: Sequence[float], tolerance: float) -> bool:
+    """The searches' stopping rule: the last :data:`_PATIENCE` iterations
+    together lowered the objective by less than ``_PATIENCE * tolerance``
+    of it (relative)."""
+    if len(history) <= _PATIENCE:
+        return False
+    earlier = history[-1 - _PATIENCE]
+    return earlier - history[-1] <= _PATIENCE * tolerance * earlier
 
 
 class _Spans:
@@ -909,10 +910,8 @@ def _fit_projected(problem, spans, x, lower, upper, s, progress, validation=None
             score_validation(np.asarray(intermediate_result.x))
             if len(history) - 1 - best["iteration"] >= s["validation_patience"]:
                 raise StopIteration
-        if len(history) > _PATIENCE:
-            earlier = history[-1 - _PATIENCE]
-            if earlier - energy <= _PATIENCE * s["tolerance"] * earlier:
-                raise StopIteration
+        if search_stalled(history, s["tolerance"]):
+            raise StopIteration
 
     try:
         # A callback that raises StopIteration ends the search with its x (scipy >= 1.11).
@@ -1086,7 +1085,7 @@ def fit_dam(
         if lead is not None:
             hold[lead] = -float(s["silence_hold"])
     cls, frame_cls = packed.classes_of(table, lead)
-    problem = _Problem(packed, cls, len(classes), s, hold, frame_cls)
+    problem = _Problem(packed, cls, frame_cls, len(classes), s, hold)
     base = _base_dominance(problem.K, problem.C, s)
     started_from = None
     if start is not None:
@@ -1126,8 +1125,7 @@ def fit_dam(
             validation, chosen, duration_cap=s["duration_cap"], duration_exponent=float(s["duration_exponent"]),
             min_duration=float(s["min_duration"]),
         )
-        held_cls, held_frame_cls = held.classes_of(table, lead)
-        held_out = _Problem(held, held_cls, len(classes), s, hold, held_frame_cls)
+        held_out = _Problem(held, *held.classes_of(table, lead), len(classes), s, hold)
     validation_info = None
     if s["refine"]:
         if held_out is not None:

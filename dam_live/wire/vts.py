@@ -18,6 +18,7 @@ channels onto VTube Studio's two lip inputs (the table in its docstring).
 
 from __future__ import annotations
 
+import functools
 import json
 from typing import Any, Mapping, NamedTuple, Sequence
 
@@ -168,13 +169,20 @@ def mouth_parameters(names: Sequence[str], values: np.ndarray) -> dict[str, floa
 
     Missing channels count as 0. Gains: ``--gain`` scales the weights first.
     """
-    index = {name: i for i, name in enumerate(names)}
+    jaw, close, smiles, frowns, pucker = _columns(tuple(names))
 
-    def channel(*wanted: str) -> float:
-        found = [float(values[index[n]]) for n in wanted if n in index]
-        return sum(found) / len(found) if found else 0.0
+    def mean(columns: tuple[int, ...]) -> float:
+        return sum(float(values[i]) for i in columns) / len(columns) if columns else 0.0
 
-    opened = OPEN_GAIN * (channel("JawOpen") - channel("MouthClose"))
-    smile = 0.5 + SMILE_GAIN * (channel("MouthSmileLeft", "MouthSmileRight")
-                                - channel("MouthFrownLeft", "MouthFrownRight") - 0.5 * channel("MouthPucker"))
+    opened = OPEN_GAIN * (mean(jaw) - mean(close))
+    smile = 0.5 + SMILE_GAIN * (mean(smiles) - mean(frowns) - 0.5 * mean(pucker))
     return {"MouthOpen": min(max(opened, 0.0), 1.0), "MouthSmile": min(max(smile, 0.0), 1.0)}
+
+
+@functools.lru_cache(maxsize=64)
+def _columns(names: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
+    """The columns :func:`mouth_parameters` reads, found once per channel list (it runs every tick)."""
+    index = {name: i for i, name in enumerate(names)}
+    groups = (("JawOpen",), ("MouthClose",), ("MouthSmileLeft", "MouthSmileRight"),
+              ("MouthFrownLeft", "MouthFrownRight"), ("MouthPucker",))
+    return tuple(tuple(index[n] for n in group if n in index) for group in groups)
