@@ -22,6 +22,7 @@ A model file is JSON, human-readable and versioned. Format version 1::
       "min_duration": absent | d_min,                     # floor of the duration in u and spans, s (optional)
       "plateau": absent | P,                              # long phonemes hold their dominance's peak, s (optional)
       "silence_hold": absent | S,                         # silences play half their animeme next to speech, s (optional)
+      "max_speed": absent | v,                            # no channel moves faster than v per second (optional)
       "output_form": "sum" | "normalised",
       "truncation": 3.0,                                  # K_trunc, in spans
       "duration_cap": 0.3,                                # seconds
@@ -103,6 +104,15 @@ silence holds A(0) until S seconds before its end and plays its second
 half over them (the breath before speech). Whatever a silence's length,
 its gestures stay next to speech and a long silence rests, instead of the
 data's silence gestures being stretched over it.
+
+With ``max_speed`` v the frames, in the order they are asked for, are
+limited in speed: no channel moves by more than ``v * |t - t_prev|``
+from the previous frame (the first frame, and the first after a stream's
+reset, is not limited). The dominance mix can hand a channel from one
+heavy-weighted phoneme to the next within a few milliseconds; a real face
+cannot move that fast, and the limit keeps such a hand-over from showing
+as a pop. Offline synthesis and a stream asked for the same frame times
+give the same frames.
 
 With ``hold_ends`` the animeme is evaluated at u clamped to [-1/2, 1/2]
 (``true``) or to [-h, h] (a number h): it holds its end values outside its
@@ -256,6 +266,8 @@ class DamModel:
         half its animeme (after speech: the first half, then A(0); a leading
         silence: A(0), then the second half); default 0: normalised time, as
         every class; needs the silence class
+    max_speed : float or None, units per second: the fastest any channel may
+        move between successive frames (None: no limit)
     output_form : {"sum", "normalised"}
     truncation : float, spans beyond which an instance is ignored
     duration_cap : float, seconds, cap on the duration used for spans
@@ -290,6 +302,7 @@ class DamModel:
     min_duration: float = 0.0
     plateau: float = 0.0
     silence_hold: float = 0.0
+    max_speed: float | None = None
     fallbacks: Mapping[str, str] = field(default_factory=dict)
     mean_durations: Mapping[str, float] = field(default_factory=dict)
     metadata: Mapping[str, Any] = field(default_factory=dict)
@@ -500,6 +513,7 @@ class DamModel:
             **({} if self.min_duration == 0.0 else {"min_duration": self.min_duration}),
             **({} if self.plateau == 0.0 else {"plateau": self.plateau}),
             **({} if self.silence_hold == 0.0 else {"silence_hold": self.silence_hold}),
+            **({} if self.max_speed is None else {"max_speed": self.max_speed}),
             "output_form": self.output_form,
             "truncation": self.truncation,
             "duration_cap": self.duration_cap,
@@ -664,6 +678,11 @@ def _validate(model: DamModel) -> None:
     if hold > 0 and SILENCE not in model.classes:
         raise ModelError(f"silence_hold: the model has no {SILENCE!r} class to apply it to")
     put("silence_hold", float(hold))
+    speed = model.max_speed
+    if speed is not None:
+        if isinstance(speed, bool) or not isinstance(speed, (int, float)) or not (math.isfinite(speed) and 0 < speed <= 1e6):
+            raise ModelError(f"max_speed: expected units per second in (0, 1e6] (or absent), got {speed!r}")
+        put("max_speed", float(speed))
     if model.weight is not None:
         weight = _array("weight", model.weight, positive=True)
         if weight.shape not in ((K,), (K, C)):

@@ -12,7 +12,7 @@ import numpy as np
 from .model import DamModel
 from .timeline import Instances
 
-__all__ = ["evaluate_reference", "fade_weight"]
+__all__ = ["evaluate_reference", "fade_weight", "limit_speed_reference"]
 
 
 def fade_weight(t: np.ndarray, fade_start: np.ndarray, fade_length: float) -> np.ndarray:
@@ -96,3 +96,14 @@ def evaluate_reference(
         numerator = (fade * fade * dominance * animeme).sum(axis=1)
         return model.rest_pose + numerator / (model.epsilon + (fade * dominance).sum(axis=1))
     return model.rest_pose + (fade * dominance * animeme).sum(axis=1)
+
+
+def limit_speed_reference(times: np.ndarray, frames: np.ndarray, max_speed: float) -> np.ndarray:
+    """The model's speed limit over *frames* [shape=(T, C)] at *times*, in
+    order, from no previous frame: frame i moves at most
+    ``max_speed * |times[i] - times[i-1]|`` per channel from limited frame i - 1."""
+    out = np.array(frames, dtype=np.float64)
+    for i in range(1, len(out)):
+        step = max_speed * abs(times[i] - times[i - 1])
+        out[i] = out[i - 1] + np.clip(out[i] - out[i - 1], -step, step)
+    return out

@@ -15,7 +15,10 @@ at most). Frames before
 :attr:`~StreamingEvaluator.watermark` equal the offline evaluation of the
 whole sequence (:func:`dam_live.synth.synthesize`); later frames are
 provisional, because phonemes still to come reach back by the model's
-truncated span.
+truncated span. A model with a speed limit (``max_speed``) limits each
+frame against the frame asked for before it, so the equality holds for the
+same frame times (as a frame clock asks for them); :meth:`reset` starts
+the limit afresh, an interrupt does not.
 
 Event policy (as :mod:`dam_live.timeline`, applied incrementally):
 
@@ -48,7 +51,7 @@ import numpy as np
 
 from .errors import DamLiveError, EventError
 from .events import PhonemeEvent
-from .kernels import evaluate_block, evaluate_streams
+from .kernels import evaluate_block, evaluate_streams, limit_block, limit_streams
 from .model import DamModel
 from .phonemes import SILENCE, PhonemeMapper
 from .timeline import GAP_TOLERANCE, OVERLAP_TOLERANCE
@@ -74,10 +77,12 @@ _COUNTERS = (
 # Per instance (rows of length capacity) and per stream (length-1 views), so a
 # bank can hold many streams in 2-D arrays that one kernel call reads.
 _INSTANCE_FIELDS = ("cls", "mu", "dur", "dspan", "fade", "start", "end", "until")
-_STREAM_FIELDS = ("count", "open", "latest", "fade_until")
+_STREAM_FIELDS = ("count", "open", "latest", "fade_until", "limit_time")
+# Per stream, a row of C: the last frame given out (the model's speed limit starts from it).
+_FRAME_FIELDS = ("limit_frame",)
 
 
-def _allocate(n_streams: int, capacity: int) -> dict:
+def _allocate(n_streams: int, capacity: int, n_channels: int) -> dict:
     arrays = {k: np.zeros((n_streams, capacity)) for k in _INSTANCE_FIELDS}
     arrays["cls"] = np.zeros((n_streams, capacity), np.int32)
     arrays["until"][:] = np.inf  # empty slots never need pruning
@@ -85,17 +90,19 @@ def _allocate(n_streams: int, capacity: int) -> dict:
     arrays["open"] = np.full(n_streams, -1, np.int32)
     arrays["latest"] = np.full(n_streams, -np.inf)
     arrays["fade_until"] = np.full(n_streams, np.inf)
+    arrays["limit_time"] = np.full(n_streams, np.nan)  # NaN: no frame given out yet
+    arrays["limit_frame"] = np.zeros((n_streams, n_channels))
     return arrays
 
 
 class _Slots:
     """Instance storage: 1-D arrays of length capacity (views into a bank's rows)."""
 
-    __slots__ = _INSTANCE_FIELDS + _STREAM_FIELDS
+    __slots__ = _INSTANCE_FIELDS + _STREAM_FIELDS + _FRAME_FIELDS
 
-    def __init__(self, capacity: int, arrays: dict | None = None) -> None:
+    def __init__(self, capacity: int, n_channels: int, arrays: dict | None = None) -> None:
         if arrays is None:
-            arrays = _allocate(1, capacity)
+            arrays = _allocate(1, capacity, n_channels)
             arrays = {k: (v[0:1] if k in _STREAM_FIELDS else v[0]) for k, v in arrays.items()}
         for name in self.__slots__:
             setattr(self, name, arrays[name])
@@ -149,7 +156,8 @@ class StreamingEvaluator:
         self._class_shift = np.maximum(model.offset_array().max(axis=1), 0.0)
         # How far before a future event's onset it can influence frames.
         self._reach_back = model.anticipation()
-        self._slots = _slots if _slots is not None else _Slots(capacity)
+        self._slots = _slots if _slots is not None else _Slots(capacity, model.n_channels)
+        self._max_speed = model.max_speed
         self._prune_at = max(2, capacity // 2)
         self._warned: set[str] = set()
         self._one_time = np.empty(1)  # buffers of frame(t), the per-tick hot path
@@ -171,6 +179,7 @@ class StreamingEvaluator:
         self._horizon = -math.inf
         self._latest = -math.inf
         self._fade_until = math.inf
+        self._slots.limit_time[0] = math.nan  # the next frame starts the speed limit afresh
 
     # Stream scalars live in the slot arrays so that a StreamBank can read
     # and update them for all streams at once.
@@ -347,6 +356,8 @@ class StreamingEvaluator:
         evaluate_block(
             self._args, times, s.cls[:n], s.mu[:n], s.dur[:n], s.dspan[:n], s.fade[:n], self.fade_length, out
         )
+        if self._max_speed is not None:
+            limit_block(times, out, self._max_speed, s.limit_time, s.limit_frame)
 
     def _advance(self, first: float, last: float) -> None:
         """Bookkeeping before evaluating frames in [first, last]."""
@@ -474,13 +485,15 @@ class StreamBank:
         if not (isinstance(n_streams, int) and n_streams >= 1):
             raise DamLiveError(f"n_streams must be a positive integer, got {n_streams!r}")
         self.model = model
-        self._arrays = _allocate(n_streams, capacity)
+        self._arrays = _allocate(n_streams, capacity, model.n_channels)
         self.streams = [
             StreamingEvaluator(
                 model,
                 capacity=capacity,
                 _slots=_Slots(
-                    capacity, {k: (v[i : i + 1] if k in _STREAM_FIELDS else v[i]) for k, v in self._arrays.items()}
+                    capacity,
+                    model.n_channels,
+                    {k: (v[i : i + 1] if k in _STREAM_FIELDS else v[i]) for k, v in self._arrays.items()},
                 ),
                 **options,
             )
@@ -515,4 +528,6 @@ class StreamBank:
             self._args, times, arrays["count"], arrays["cls"], arrays["mu"], arrays["dur"], arrays["dspan"],
             arrays["fade"], self.streams[0].fade_length, self._out,
         )
+        if self.model.max_speed is not None:
+            limit_streams(times, self._out, self.model.max_speed, arrays["limit_time"], arrays["limit_frame"])
         return self._out

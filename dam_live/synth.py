@@ -13,7 +13,7 @@ import numpy as np
 
 from .errors import DamLiveError, EventError
 from .events import PhonemeEvent
-from .kernels import evaluate_block
+from .kernels import evaluate_block, limit_block
 from .model import DamModel
 from .timeline import Instances, instances_from_events
 
@@ -40,7 +40,8 @@ def frame_times(duration: float, fps: float, *, start: float = 0.0) -> np.ndarra
 def evaluate_instances(
     model: DamModel, instances: Instances, times: np.ndarray, *, fade_length: float = 0.0
 ) -> np.ndarray:
-    """Frames [shape=(T, C)] at sorted *times* from explicit instances (numba)."""
+    """Frames [shape=(T, C)] at sorted *times* from explicit instances (numba),
+    speed-limited in time order when the model has a ``max_speed``."""
     times = np.ascontiguousarray(times, dtype=np.float64)
     if times.ndim != 1:
         raise EventError(f"times must be one-dimensional, got shape {times.shape}")
@@ -54,6 +55,8 @@ def evaluate_instances(
         np.ascontiguousarray(instances.mu), np.ascontiguousarray(instances.dur),
         np.ascontiguousarray(instances.dspan), np.ascontiguousarray(instances.fade), float(fade_length), out,
     )
+    if model.max_speed is not None and times.size:
+        limit_block(times, out, model.max_speed, np.full(1, np.nan), np.zeros(model.n_channels))
     return out
 
 

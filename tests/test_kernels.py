@@ -8,7 +8,7 @@ import pytest
 
 from dam_live import kernels
 from dam_live.errors import EventError, ModelError
-from dam_live.reference import evaluate_reference
+from dam_live.reference import evaluate_reference, limit_speed_reference
 from dam_live.synth import evaluate_instances
 from dam_live.timeline import Instances, instances_from_events
 from factories import random_events, random_model
@@ -185,3 +185,46 @@ def test_importing_the_streaming_kernels_leaves_training_alone():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "[]"
+
+
+# -- the output speed limit (DamModel.max_speed) ------------------------------
+
+
+def test_speed_limit_kernel_equals_reference(rng):
+    times = np.cumsum(rng.uniform(0.0, 0.02, 200))
+    raw = rng.normal(0.0, 0.3, (200, 5))
+    out = raw.copy()
+    last_time, last_frame = np.full(1, np.nan), np.zeros(5)
+    kernels.limit_block(times, out, 4.0, last_time, last_frame)
+    np.testing.assert_allclose(out, limit_speed_reference(times, raw, 4.0), atol=1e-12)
+    steps = np.abs(np.diff(out, axis=0)) - 4.0 * np.diff(times)[:, None]
+    assert steps.max() <= 1e-12
+    assert last_time[0] == times[-1] and np.array_equal(last_frame, out[-1])
+    # in two calls, the second starts from the first's last frame: the same frames
+    split = raw.copy()
+    state = np.full(1, np.nan), np.zeros(5)
+    kernels.limit_block(times[:77], split[:77], 4.0, *state)
+    kernels.limit_block(times[77:], split[77:], 4.0, *state)
+    np.testing.assert_allclose(split, out, atol=1e-12)
+
+
+def test_speed_limit_of_many_streams_limits_each_from_its_own_last_frame(rng):
+    last_time = np.array([np.nan, 1.0, 1.0])
+    last_frame = np.array([[9.0, 9.0], [0.0, 0.0], [1.0, -1.0]])
+    out = np.array([[0.5, -0.5], [0.5, -0.5], [0.5, -0.5]])
+    kernels.limit_streams(np.array([1.1, 1.1, 1.01]), out, 2.0, last_time, last_frame)
+    # no frame yet: as it is; 0.1 s at 2/s: 0.2 at most; 0.01 s: 0.02 at most
+    np.testing.assert_allclose(out, [[0.5, -0.5], [0.2, -0.2], [0.98, -0.98]])
+    np.testing.assert_array_equal(last_frame, out)
+    np.testing.assert_allclose(last_time, [1.1, 1.1, 1.01])
+
+
+def test_speed_limit_wrappers_name_what_is_wrong():
+    with pytest.raises(EventError, match="last_frame"):
+        kernels.limit_block(np.zeros(2), np.zeros((2, 3)), 1.0, np.zeros(1), np.zeros((1, 3)))
+    with pytest.raises(EventError, match="differ in length"):
+        kernels.limit_block(np.zeros(2), np.zeros((2, 3)), 1.0, np.zeros(1), np.zeros(4))
+    with pytest.raises(EventError, match="differ in length"):
+        kernels.limit_streams(np.zeros(2), np.zeros((2, 3)), 1.0, np.zeros(3), np.zeros((2, 3)))
+    with pytest.raises(ModelError, match="max_speed"):
+        kernels.limit_block(np.zeros(2), np.zeros((2, 3)), 0.0, np.zeros(1), np.zeros(3))

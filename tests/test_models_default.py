@@ -5,8 +5,10 @@ after speech; away from speech the mouth stays near the recorded face in
 silence (before speech, as the data's leading silences show it; after it,
 as its trailing silences settle), however long the silence;
 every dominance reaches zero continuously, so the output has no jumps (it
-gets finer as frames get closer, which a jump would not); and streaming at
-the live lookahead gives exactly the offline output, with no phoneme late.
+gets finer as frames get closer, which a jump would not); its speed limit
+keeps every channel within 0.05 between frames 10 ms apart, offline,
+streaming and through interrupts; and streaming at the live lookahead
+gives exactly the offline output, with no phoneme late.
 """
 
 from __future__ import annotations
@@ -22,6 +24,10 @@ from dam_live.stream import StreamingEvaluator
 from dam_live.synth import frame_times, synthesize
 
 MODEL = load_default_model()
+#: The dominance mix alone, without the output's speed limit.
+RAW = MODEL.replace(max_speed=None)
+#: The most any channel may move between frames 10 ms apart (issue 11).
+MAX_STEP_10MS = 0.05
 #: Away from speech the mouth stays this close to the recorded face in silence
 #: (per channel; the data's own silence frames spread several times wider).
 NEAR_SILENCE = 0.05
@@ -30,6 +36,16 @@ NEAR_SILENCE = 0.05
 def _silence_pose() -> np.ndarray:
     """The mean recorded face over every silence frame of the training data."""
     return np.asarray(MODEL.metadata["training"]["silence_pose"], np.float64)
+
+
+@pytest.fixture(scope="module")
+def grid_test_utterances(grid_dir):
+    """The held-out test utterances of the shared data (the split the model never saw)."""
+    from dam_live.io.dataset import load_dataset
+    from dam_live.train.split import split_utterances
+
+    utterances, _ = load_dataset(grid_dir, channels=list(MODEL.channels))
+    return split_utterances(utterances, test_fraction=0.2)[1]
 
 
 @pytest.fixture(scope="module")
@@ -83,6 +99,7 @@ def test_the_shipped_model_has_the_edge_options():
     # no animeme extrapolates, every dominance tapers to zero, silences rest away from speech
     assert MODEL.clamp <= 0.5 and MODEL.taper and MODEL.silence_hold > 0
     assert LEAD_SILENCE in MODEL.classes and MODEL.anticipation_limit == DEFAULT_LOOKAHEAD
+    assert MODEL.max_speed is not None and MODEL.max_speed * 0.01 <= MAX_STEP_10MS
 
 
 def test_an_idle_stream_shows_the_rest_pose_which_is_the_face_settled_after_speech(recorded_silence):
@@ -152,15 +169,56 @@ def test_the_output_has_no_jumps_on_adversarial_sequences():
     # A jump (a dominance cut, a renormalisation onto silence) keeps its size however close the
     # frames are; a continuous output's steps shrink with the frame interval. Where the 10 ms
     # steps are largest, frames 0.1 ms apart must step at least 10x less.
+    # Checked on the dominance mix alone: the speed limit would hide a jump.
     rng = np.random.default_rng(11)
     for _ in range(8):
         events = _adversarial(rng)
         coarse_t = frame_times(events[-1].end + 1.0, 100.0)
-        coarse = np.abs(np.diff(synthesize(MODEL, events, coarse_t), axis=0)).max(axis=1)
+        coarse = np.abs(np.diff(synthesize(RAW, events, coarse_t), axis=0)).max(axis=1)
         for i in np.argsort(coarse)[-5:]:
             fine_t = np.linspace(coarse_t[i], coarse_t[i + 1], 101)
-            fine = np.abs(np.diff(synthesize(MODEL, events, fine_t), axis=0)).max()
+            fine = np.abs(np.diff(synthesize(RAW, events, fine_t), axis=0)).max()
             assert fine <= coarse[i] / 10 + 1e-6, (coarse_t[i], coarse[i], fine)
+
+
+def test_no_channel_moves_more_than_005_between_frames_10_ms_apart_offline_streaming_or_interrupted():
+    rng = np.random.default_rng(23)
+    raw_steps = []
+    for _ in range(6):
+        events = _adversarial(rng)
+        times = frame_times(events[-1].end + 1.0, 100.0)
+        offline = synthesize(MODEL, events, times)
+        assert np.abs(np.diff(offline, axis=0)).max() <= MAX_STEP_10MS + 1e-9
+        raw_steps.append(np.abs(np.diff(synthesize(RAW, events, times), axis=0)).max())
+        # live: pushed at the lookahead, interrupted (barge-in) at random moments, speech resuming after each
+        stream = StreamingEvaluator(MODEL, strict=False)
+        interrupts = set(rng.choice(len(times), size=3, replace=False).tolist())
+        frames, pushed = [], 0
+        for i, now in enumerate(times):
+            if i in interrupts:
+                stream.interrupt(float(now))
+                while pushed < len(events) and events[pushed].start < now + 0.2:  # what was cut is not said
+                    pushed += 1
+            while pushed < len(events) and events[pushed].start - DEFAULT_LOOKAHEAD <= now:
+                stream.push(events[pushed])
+                pushed += 1
+            frames.append(stream.frame(float(now)))
+        assert np.abs(np.diff(np.array(frames), axis=0)).max() <= MAX_STEP_10MS + 1e-9
+    assert max(raw_steps) > 2 * MAX_STEP_10MS  # the dominance mix alone hands channels over faster
+
+
+def test_the_speed_limit_changes_the_test_speech_little(grid_test_utterances):
+    # Its cost on held-out speech: it moves few frames, and those by little against the model's
+    # own error (RMSE 0.0175 on the test split). Where the mix hands a channel over at 9/s it
+    # lags by up to 0.1 for a few frames (MODEL_CARD.md, Edges).
+    deltas, moved = [], []
+    for u in grid_test_utterances[:40]:
+        times = frame_times(float(u.times[-1]), 100.0)
+        delta = synthesize(MODEL, u.events, times, strict=False) - synthesize(RAW, u.events, times, strict=False)
+        deltas.append(delta)
+        moved.append(np.mean(np.abs(delta).max(axis=1) > 1e-6))
+    assert float(np.sqrt(np.mean(np.concatenate(deltas) ** 2))) < 0.002
+    assert float(np.mean(moved)) < 0.05
 
 
 def test_streaming_at_the_live_lookahead_is_the_offline_output_with_nothing_late():

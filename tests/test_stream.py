@@ -294,3 +294,23 @@ def test_a_silence_is_leading_until_speech_and_again_after_an_interrupt(rng):
     stream.reset()
     stream.push(E("sil", 0.0, 0.3))
     assert stream._slots.cls[0] == lead
+
+
+def test_a_speed_limited_model_streams_its_offline_frames_and_a_reset_starts_the_limit_afresh(rng):
+    model = random_model(rng, n_channels=4, output_form="normalised").replace(max_speed=3.0)
+    events = random_events(rng, 30)
+    times = frame_times(events[-1].end + 0.5, 100.0)
+    offline = synthesize(model, events, times)
+    raw = synthesize(model.replace(max_speed=None), events, times)
+    assert np.abs(np.diff(offline, axis=0)).max() <= 3.0 / 100 + 1e-12
+    assert np.abs(np.diff(raw, axis=0)).max() > 3.0 / 100  # the limit had something to do
+    stream = StreamingEvaluator(model)
+    stream.push_many(events)
+    np.testing.assert_allclose(np.array([stream.frame(float(t)) for t in times]), offline, atol=1e-12)
+    bank = StreamBank(model, 3)
+    bank[2].push_many(events)
+    np.testing.assert_allclose(np.array([bank.tick(float(t))[2].copy() for t in times]), offline, atol=1e-12)
+    stream.reset()
+    stream.push_many(events)
+    later = times[times > 1.0]
+    np.testing.assert_allclose(stream.frames(later), synthesize(model, events, later), atol=1e-12)

@@ -95,7 +95,8 @@ def measure_training_speed(
     warm_up = time.perf_counter() - warm
     start, start_seconds = None, 0.0
     if from_cm:
-        start, start_seconds = _cohen_massaro_start(utterances, channels, chosen, quick)
+        start_limits = dict(training.get("start_search") or {})
+        start, start_seconds = _cohen_massaro_start(utterances, channels, chosen, quick, start_limits)
     result = fit_dam(utterances, channels=channels, start=start, **chosen)
     info = result.info
     figures = {
@@ -125,12 +126,12 @@ def measure_training_speed(
     return figures
 
 
-def _cohen_massaro_start(utterances, channels, settings, quick: bool) -> tuple[Any, float]:
+def _cohen_massaro_start(utterances, channels, settings, quick: bool, limits: dict) -> tuple[Any, float]:
     """The Cohen-Massaro a recipe starts from, fitted as ``dam-live train --start cohen-massaro`` fits it
-    (DAM's channels and classes, by the same rule), and its seconds."""
+    (DAM's channels and classes, by the same rule, with the recipe's search *limits*), and its seconds."""
     from ..train.baselines import fit_cohen_massaro
 
-    limits = dict(QUICK_COHEN_MASSARO) if quick else {}
+    limits = dict(QUICK_COHEN_MASSARO) if quick else limits
     started = time.perf_counter()
     cm = fit_cohen_massaro(utterances, channels=channels, min_frames=settings["min_frames"], **limits)
     return cm, time.perf_counter() - started

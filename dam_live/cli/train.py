@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 __all__ = ["register"]
@@ -143,6 +144,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "data's silence gestures over its length (default: 0, normalised time over the whole silence)",
     )
     parser.add_argument(
+        "--max-speed", type=float, metavar="UNITS_PER_S",
+        help="limit the output's speed: no channel moves faster than this many units per second between "
+        "frames (a real face cannot; the recorded GRID faces move at most about 5/s), so a fast hand-over "
+        "between two phonemes does not show as a pop. Applied to the fitted model; with --validation the "
+        "validation RMSE is reported with and without it (default: no limit)",
+    )
+    parser.add_argument(
         "--lead-silence", action="store_true",
         help="a silence before an utterance's first speech gets its own class (sil_lead): the breath before "
         "speech, not the lips settling after it (with --silence-hold it plays next to the speech that follows)",
@@ -162,6 +170,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="where the dominance search starts: every span at its start value (default), or a "
         "Cohen-Massaro model fitted on the same utterances first (use with --power 1 --duration-exponent 0 "
         "--per-channel-spans --weights channel --offsets channel: that DAM family contains Cohen-Massaro)",
+    )
+    parser.add_argument(
+        "--start-iterations", type=int, metavar="N",
+        help="with --start cohen-massaro: stop the Cohen-Massaro start's searches (the shared stage and each "
+        "channel's) after N L-BFGS-B iterations instead of fitting it to convergence (up to 100 and 500, "
+        "minutes): the joint search refines it anyway. The default model starts from 30 (default: converge)",
+    )
+    parser.add_argument(
+        "--start-tolerance", type=float, metavar="FRACTION",
+        help="with --start cohen-massaro: stop the start's searches when an iteration lowers its error by "
+        "less than this fraction (default: 1e-5, as the baseline)",
     )
     parser.add_argument(
         "--baselines", metavar="FILE",
@@ -229,6 +248,9 @@ def run(args: argparse.Namespace) -> int:
     from ._paths import check_output_path
 
     check_output_path(args.out, "--out")  # before the data loads and the fit runs (minutes)
+    start_search_limits(iterations=args.start_iterations, tolerance=args.start_tolerance)  # checked before the fit
+    if args.max_speed is not None and not (math.isfinite(args.max_speed) and args.max_speed > 0):
+        raise ConfigError(f"--max-speed must be a positive number of units per second, got {args.max_speed!r}")
     started = time.perf_counter()
     progress = not args.no_progress and sys.stderr.isatty()
     utterances, report = load_dataset(args.data, skip_bad=args.skip_bad, limit=args.limit, progress=progress)
@@ -268,6 +290,8 @@ def run(args: argparse.Namespace) -> int:
     start = None
     if args.start == "cohen-massaro":
         start = _cohen_massaro_start(utterances, args, progress)
+        if start.info.get("search_limits"):
+            metadata["training"]["start_search"] = start.info["search_limits"]
     extra = {}
     if args.sigma_bounds:
         extra["sigma_bounds"] = tuple(args.sigma_bounds)
@@ -313,6 +337,8 @@ def run(args: argparse.Namespace) -> int:
         **extra,
     )
     model = result.model
+    if args.max_speed is not None:
+        model = _with_speed_limit(model, args.max_speed, validation)
     model.save(args.out)
     info = result.info
     err = sys.stderr
@@ -335,8 +361,31 @@ def run(args: argparse.Namespace) -> int:
         record = info["validation"]
         print(f"dam-live train: validation RMSE {min(record['rmse']):.5f} on {record['n_utterances']} held-out "
               f"utterances, lowest at iteration {record['best_iteration']}", file=err)
+    limit = model.metadata.get("training", {}).get("max_speed")
+    if isinstance(limit, dict) and "validation_rmse" in limit:
+        print(f"dam-live train: with the speed limit of {model.max_speed:g}/s, validation RMSE "
+              f"{limit['validation_rmse']:.5f} (without: {limit['validation_rmse_without']:.5f})", file=err)
     print(f"dam-live train: wrote {args.out}", file=err)
     return 0
+
+
+def _with_speed_limit(model, max_speed: float, validation):
+    """*model* with its output speed limit, and (with validation utterances) both validation
+    scores in its metadata: the fit never sees the limit, so it is scored as synthesis gives it."""
+    import numpy as np
+
+    from ..train.evaluate import predict_offline
+
+    limited = model.replace(max_speed=max_speed)
+    record: dict = {"units_per_second": max_speed}
+    if validation:
+        channels = list(model.channels)
+        for key, which in (("validation_rmse", limited), ("validation_rmse_without", model.replace(max_speed=None))):
+            errors = [predict_offline(which, u, channels) - u.select(channels).values for u in validation]
+            record[key] = round(float(np.sqrt(np.mean(np.concatenate(errors) ** 2))), 7)
+    metadata = dict(limited.metadata)
+    metadata["training"] = {**metadata.get("training", {}), "max_speed": record}
+    return limited.replace(metadata=metadata)
 
 
 def _cohen_massaro_start(utterances, args: argparse.Namespace, progress: bool):
@@ -362,4 +411,26 @@ def _cohen_massaro_start(utterances, args: argparse.Namespace, progress: bool):
         print(f"dam-live train: {args.baselines} was fitted on other utterances or channels: fitting "
               "Cohen-Massaro again", file=sys.stderr)
     print("dam-live train: fitting Cohen-Massaro to start from", file=sys.stderr)
-    return fit_cohen_massaro(utterances, channels=channels, classes=classes, fallbacks=fallbacks, progress=progress)
+    limits = start_search_limits(iterations=args.start_iterations, tolerance=args.start_tolerance)
+    cm = fit_cohen_massaro(utterances, channels=channels, classes=classes, fallbacks=fallbacks, progress=progress,
+                           **limits)
+    if limits:
+        cm.info["search_limits"] = limits
+    return cm
+
+
+def start_search_limits(*, iterations: int | None = None, tolerance: float | None = None) -> dict:
+    """The keyword arguments of :func:`~dam_live.train.baselines.fit_cohen_massaro` for a
+    Cohen-Massaro start stopped early (``--start-iterations``, ``--start-tolerance``); {} for none."""
+    from ..errors import ConfigError
+
+    limits: dict = {}
+    if iterations is not None:
+        if iterations < 1:
+            raise ConfigError(f"--start-iterations must be at least 1, got {iterations}")
+        limits.update(max_shared_iterations=iterations, max_iterations=iterations)
+    if tolerance is not None:
+        if not (math.isfinite(tolerance) and 0 < tolerance < 1):
+            raise ConfigError(f"--start-tolerance must be a fraction in (0, 1), got {tolerance!r}")
+        limits["tolerance"] = tolerance
+    return limits

@@ -4,7 +4,8 @@ Modules (private ones start with an underscore; numba code only there)::
 
     kernels/__init__.py   this map; re-exports the streaming wrappers
     kernels/streaming.py  public wrappers of the evaluation kernels
-                          (evaluate_block, evaluate_streams) and warm_up()
+                          (evaluate_block, evaluate_streams), of the output
+                          speed limit (limit_block, limit_streams) and warm_up()
     kernels/training.py   public wrappers of the DAM training kernels
                           (train_dam_gram, train_dam_loss, cholesky_solve)
     kernels/baselines.py  public wrappers of the baselines' training kernels
@@ -88,6 +89,6 @@ def _drop_stale_caches() -> None:
 
 _drop_stale_caches()
 
-from .streaming import evaluate_block, evaluate_streams, warm_up  # noqa: E402
+from .streaming import evaluate_block, evaluate_streams, limit_block, limit_streams, warm_up  # noqa: E402
 
-__all__ = ["evaluate_block", "evaluate_streams", "warm_up"]
+__all__ = ["evaluate_block", "evaluate_streams", "limit_block", "limit_streams", "warm_up"]

@@ -89,3 +89,40 @@ def _evaluate_streams(times, counts, cls, mu, dur, dspan, fade, fade_length, coe
                         span_after, weight, offset, power, cut, scale, truncation, shared_span, clamp, lead,
                         window, min_duration, duration_cap, plateau, hold, acc, numerator, denominator)
         _finish(rest, numerator, denominator, epsilon, normalised, out[s])
+
+
+@njit(cache=True, inline="always")
+def _limit_row(t, row, max_speed, last_time, last_frame):
+    """Move *row* (the raw frame at t) at most ``max_speed * |t - last_time|``
+    from *last_frame* per channel, then make it the last frame. A NaN
+    *last_time* (no frame yet) leaves the row as it is. Returns the new last time."""
+    if last_time == last_time:
+        step = max_speed * abs(t - last_time)
+        for c in range(row.shape[0]):
+            d = row[c] - last_frame[c]
+            if d > step:
+                row[c] = last_frame[c] + step
+            elif d < -step:
+                row[c] = last_frame[c] - step
+    for c in range(row.shape[0]):
+        last_frame[c] = row[c]
+    return t
+
+
+@njit("void(float64[::1], float64[:, ::1], float64, float64[::1], float64[::1])", cache=True)
+def _limit_block(times, out, max_speed, last_time, last_frame):
+    """The speed limit over one stream's frames, in order: row i of *out*
+    moves at most ``max_speed * |times[i] - times[i-1]|`` from row i - 1,
+    the first from the stream's previous frame (last_time[0], last_frame)."""
+    t = last_time[0]
+    for i in range(times.shape[0]):
+        t = _limit_row(times[i], out[i], max_speed, t, last_frame)
+    last_time[0] = t
+
+
+@njit("void(float64[::1], float64[:, ::1], float64, float64[::1], float64[:, ::1])", cache=True)
+def _limit_streams(times, out, max_speed, last_time, last_frame):
+    """The speed limit of one tick of many streams: row s of *out* (stream s
+    at times[s]) from that stream's previous frame (last_time[s], last_frame[s])."""
+    for s in range(times.shape[0]):
+        last_time[s] = _limit_row(times[s], out[s], max_speed, last_time[s], last_frame[s])

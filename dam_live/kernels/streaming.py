@@ -21,9 +21,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import EventError, ModelError
-from ._streaming import _evaluate_block, _evaluate_streams
+from ._streaming import _evaluate_block, _evaluate_streams, _limit_block, _limit_streams
 
-__all__ = ["evaluate_block", "evaluate_streams", "warm_up"]
+__all__ = ["evaluate_block", "evaluate_streams", "limit_block", "limit_streams", "warm_up"]
 
 _REAL = (int, float, np.integer, np.floating)
 _BOOL = (bool, np.bool_)
@@ -109,6 +109,61 @@ def evaluate_streams(args, times, counts, cls, mu, dur, dspan, fade, fade_length
                fade_length=fade_length)
 
 
+def limit_block(times, out, max_speed, last_time, last_frame) -> None:
+    """The speed limit (:attr:`DamModel.max_speed <dam_live.model.DamModel.max_speed>`)
+    over one stream's frames, in place.
+
+    Row i of *out* moves at most ``max_speed * |times[i] - times[i-1]|`` per
+    channel from row i - 1 (the first row from the stream's previous frame);
+    the stream's state is updated to the last row.
+
+    Parameters
+    ----------
+    times : np.ndarray [shape=(T,), float64, seconds]
+    out : np.ndarray [shape=(T, C), float64, C-contiguous, writable], the raw frames
+    max_speed : float, units per second (> 0)
+    last_time : np.ndarray [shape=(1,), float64], the previous frame's time (NaN: none)
+    last_frame : np.ndarray [shape=(C,), float64], the previous frame
+    """
+    arrays = (("times", times, np.float64, 1), ("out", out, np.float64, 2),
+              ("last_time", last_time, np.float64, 1), ("last_frame", last_frame, np.float64, 1))
+    _check_limit(arrays, max_speed, len(times) == len(out) and len(last_time) == 1
+                 and len(last_frame) == out.shape[1])
+    _limit_block(times, out, float(max_speed), last_time, last_frame)
+
+
+def limit_streams(times, out, max_speed, last_time, last_frame) -> None:
+    """The speed limit of one tick of many streams, in place: row s of *out*
+    (stream s at ``times[s]``) from that stream's previous frame.
+
+    Parameters
+    ----------
+    times : np.ndarray [shape=(S,), float64, seconds]
+    out : np.ndarray [shape=(S, C), float64, C-contiguous, writable]
+    max_speed : float, units per second (> 0)
+    last_time : np.ndarray [shape=(S,), float64] (NaN: the stream has no frame yet)
+    last_frame : np.ndarray [shape=(S, C), float64]
+    """
+    arrays = (("times", times, np.float64, 1), ("out", out, np.float64, 2),
+              ("last_time", last_time, np.float64, 1), ("last_frame", last_frame, np.float64, 2))
+    _check_limit(arrays, max_speed, len(times) == len(out) == len(last_time) == len(last_frame)
+                 and last_frame.shape[1:] == out.shape[1:])
+    _limit_streams(times, out, float(max_speed), last_time, last_frame)
+
+
+def _check_limit(arrays, max_speed, lengths_agree) -> None:
+    """The checks numba cannot make for the speed-limit kernels: types, then lengths."""
+    for name, value, dtype, ndim in arrays:
+        problem = _array_problem(name, value, dtype, ndim)
+        if problem:
+            raise EventError(problem)
+    if not lengths_agree:
+        raise EventError("speed limit: times, frames and the stream state differ in length: "
+                         + ", ".join(f"{name} {value.shape}" for name, value, _, _ in arrays))
+    if isinstance(max_speed, _BOOL) or not isinstance(max_speed, _REAL) or not max_speed > 0:
+        raise ModelError(f"max_speed: expected units per second > 0, got {max_speed!r}")
+
+
 def _array_problem(name, value, dtype, ndim) -> str | None:
     if not isinstance(value, np.ndarray):
         return f"{name}: expected a numpy array, got {type(value).__name__}"
@@ -172,3 +227,5 @@ def warm_up() -> None:
     _evaluate_block(one, cls, one, one, one, one, 0.1, *model, out)
     _evaluate_streams(one, np.ones(1, np.int32), cls.reshape(1, 1), one.reshape(1, 1), one.reshape(1, 1),
                       one.reshape(1, 1), one.reshape(1, 1), 0.1, *model, out)
+    _limit_block(one, out, 1.0, np.full(1, np.nan), np.zeros(1))
+    _limit_streams(one, out, 1.0, np.zeros(1), np.zeros((1, 1)))
