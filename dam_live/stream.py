@@ -211,6 +211,11 @@ class StreamingEvaluator:
         self._slots.fade_until[0] = t
 
     @property
+    def has_open_event(self) -> bool:
+        """An onset-only event is still open (the next onset or an end closes it)."""
+        return self._open >= 0
+
+    @property
     def active(self) -> int:
         """Number of instances in the window."""
         return int(self._slots.count[0])

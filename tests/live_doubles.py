@@ -41,12 +41,24 @@ class RecordingServer:
         self.messages: list[str] = []
         self.on_message = None
         self.started = self.stopped = False
+        self.streams = None  # the stream names a ?stream= may give (the driver sets them)
+        self.draining = False
+        self.closed_with: int | None = None
 
     async def start(self):
         self.started = True
 
     async def stop(self):
         self.stopped = True
+
+    def client_stream(self, client_id):
+        return None
+
+    def drain(self):
+        self.draining = True
+
+    async def close_clients(self, code=1012, reason="draining: reconnect"):
+        self.closed_with = code
 
     def formats_in_use(self):
         return self.formats

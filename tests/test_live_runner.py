@@ -28,7 +28,7 @@ from dam_live.live.outputs import (
     WsFrame,
     WsMessage,
 )
-from dam_live.live.runner import LiveRunner, StreamSpec
+from dam_live.live.runner import SETTLE_SECONDS, LiveRunner, StreamSpec
 from dam_live.model import load_default_model
 from dam_live.retarget import ARKIT_NAMES
 from dam_live.synth import synthesize
@@ -587,3 +587,28 @@ def test_a_stream_with_its_own_token_takes_only_messages_that_carry_it(model):
     # The first stream is the default: a message naming none is checked all the same.
     (reply,) = runner.handle_text('{"type": "interrupt"}', now=0.1, client="mallory")
     assert json.loads(reply)["code"] == "forbidden"
+
+
+def test_a_connection_s_stream_takes_the_messages_that_name_none(model):
+    alice, bob = CollectingOutput(target="model"), CollectingOutput(target="model")
+    runner = LiveRunner([StreamSpec("alice", model, outputs=[alice]), StreamSpec("bob", model, outputs=[bob])],
+                        t0=0.0, lookahead=0.1)
+    replies = runner.handle_text(batch(id=1), now=0.0, stream="bob")  # from a client of ?stream=bob
+    assert json.loads(replies[0])["stream"] == "bob"
+    replies = runner.handle_text(batch(stream="alice", id=2, offset=1.0), now=0.0, stream="bob")
+    assert json.loads(replies[0])["stream"] == "alice"  # a message's own "stream" wins
+    assert json.loads(runner.handle_text(batch(id=3), now=0.0, stream="carol")[0])["code"] == "unknown_stream"
+
+
+def test_speaking_lists_the_streams_with_speech_still_to_show(model):
+    runner = LiveRunner([StreamSpec("alice", model), StreamSpec("bob", model)], t0=0.0, lookahead=0.1)
+    assert runner.speaking(0.0) == []
+    runner.handle_text(batch(stream="bob"), now=0.0)  # ends at 0.46 s
+    assert runner.speaking(0.3) == ["bob"]
+    # the frame shown at clock time T is of T - 0.1 (the lookahead); the lips settle for SETTLE_SECONDS
+    assert runner.speaking(0.46 + 0.1 + SETTLE_SECONDS - 0.01) == ["bob"]
+    assert runner.speaking(0.46 + 0.1 + SETTLE_SECONDS + 0.01) == []
+    runner.handle_text(json.dumps({"phoneme": "AA", "start": 2.0, "stream": "alice"}), now=1.9)  # onset only: open
+    assert runner.speaking(5.0) == ["alice"]
+    runner.handle_text(json.dumps({"type": "end", "stream": "alice", "t": 2.3}), now=2.0)
+    assert runner.speaking(2.3 + 0.1 + SETTLE_SECONDS + 0.01) == []

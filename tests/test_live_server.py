@@ -26,7 +26,7 @@ from dam_live.live.outputs import (
     VRChatOutput,
     WebSocketOutput,
 )
-from dam_live.live.runner import LiveRunner, StreamSpec
+from dam_live.live.runner import SETTLE_SECONDS, LiveRunner, StreamSpec
 from dam_live.live.server import LiveServer, build_server, build_stream_specs, make_frame_server
 from dam_live.live.websocket import FrameServer
 from dam_live.retarget import ARKIT_NAMES
@@ -475,3 +475,60 @@ def test_a_stream_token_in_the_config_reaches_the_runner():
     assert json.loads(reply)["code"] == "forbidden"
     (ack,) = runner.handle_text('{"type": "interrupt", "stream": "alice", "token": "alice-secret"}', now=0.0)
     assert json.loads(ack)["of"] == "interrupt"
+
+
+async def _http_status(port: int, path: str) -> int:
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    writer.write(f"GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n".encode())
+    await writer.drain()
+    status = int((await asyncio.wait_for(reader.read(), 3.0)).split()[1])
+    writer.close()
+    return status
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("timeout, speech_end, closes_at", [(5.0, 0.46, 0.56 + SETTLE_SECONDS), (0.2, 3.0, 0.2)])
+def test_a_drain_finishes_the_speech_then_tells_clients_to_reconnect(model, timeout, speech_end, closes_at):
+    # SIGTERM in serve: readiness fails at once, new clients are refused, the word being said is
+    # shown to its end and the lips settle (the frame at tick time T shows T - lookahead), then
+    # the clients get 1012; or the drain's time runs out first.
+    async def scenario():
+        clock = ManualClock(50.0)
+        runner = LiveRunner([StreamSpec("main", model, outputs=[WebSocketOutput()])], t0=clock.now())
+        ws = make_frame_server("127.0.0.1", 0, clock=clock)
+        server = LiveServer(runner, clock=clock, ws=ws)
+        await server.start()
+        task = asyncio.create_task(server.run())
+        times, k = [], 0
+        try:
+            async with connect(ws.url) as client:
+                await recv_type(client, "welcome")
+                await client.send('{"type":"utterance","start":"now"}')
+                await client.send(batch([("M", 0.1, 0.18), ("AA", 0.18, speech_end)], id=2))
+                await recv_type(client, "ack")
+                await recv_type(client, "ack")
+                server.drain(timeout)
+                assert await _http_status(ws.port, "/readyz") == 503
+                assert await _http_status(ws.port, "/healthz") == 200
+                with pytest.raises(InvalidStatus):
+                    async with connect(ws.url):
+                        pass
+                try:
+                    while k < 6 * FPS:
+                        k += 1
+                        clock.set(50.0 + k / FPS)
+                        times.append((await next_frame(client))["t"])
+                except ConnectionClosed:
+                    pass
+                code = client.close_code
+            await asyncio.wait_for(task, 3.0)
+        finally:
+            server.stop()
+            await server.close()
+        return code, k / FPS, times
+
+    code, closed_at, times = asyncio.run(scenario())
+    assert code == 1012
+    assert closed_at == pytest.approx(closes_at, abs=1.5 / FPS)
+    if timeout > speech_end:
+        assert times[-1] >= speech_end - 1 / FPS  # the whole word was shown before the close

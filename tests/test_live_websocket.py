@@ -530,3 +530,66 @@ def test_abrupt_disconnects_leave_no_pending_task_behind():
 
     lingering = run(scenario())
     assert problems == [] and lingering == 0
+
+
+# -- running as one of several replicas -------------------------------------------
+
+
+async def http_get(port: int, path: str) -> tuple[int, str]:
+    """A plain HTTP/1.1 GET, as a load balancer's health check sends it: (status, body)."""
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    writer.write(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n".encode())
+    await writer.drain()
+    raw = await asyncio.wait_for(reader.read(), WAIT)
+    writer.close()
+    head, _, body = raw.decode().partition("\r\n\r\n")
+    return int(head.split()[1]), body
+
+
+def test_health_and_readiness_answer_plain_http_without_a_token_and_readiness_fails_while_draining():
+    async def scenario():
+        async with server(token="s3cret") as s:
+            before = [await http_get(s.port, "/healthz"), await http_get(s.port, "/readyz")]
+            s.drain()
+            after = [await http_get(s.port, "/healthz"), await http_get(s.port, "/readyz")]
+            with pytest.raises(InvalidStatus) as refused:
+                async with connect(f"ws://127.0.0.1:{s.port}/?token=s3cret"):
+                    pass
+            return before, after, refused.value.response.status_code
+
+    before, after, status = run(scenario())
+    assert before == [(200, "ok\n"), (200, "ready\n")]
+    assert after == [(200, "ok\n"), (503, "draining\n")]
+    assert status == 503  # a draining replica takes no new client
+
+
+def test_the_stream_in_the_url_must_exist_and_is_kept_for_the_client():
+    async def scenario():
+        async with server(streams=["alice", "bob"]) as s:
+            with pytest.raises(InvalidStatus) as unknown:
+                async with connect(f"ws://127.0.0.1:{s.port}/?stream=carol"):
+                    pass
+            async with connect(f"ws://127.0.0.1:{s.port}/?stream=bob") as ws:
+                hello = await welcome(ws)
+                return unknown.value.response, s.client_stream(hello["client"])
+
+    response, stream = run(scenario())
+    assert response.status_code == 404 and b"unknown stream 'carol'" in response.body
+    assert stream == "bob"
+
+
+def test_close_clients_tells_them_to_reconnect_with_1012_and_the_welcome_names_the_replica():
+    async def scenario():
+        async with server(instance="replica-a") as s:
+            async with connect(f"ws://127.0.0.1:{s.port}/") as ws:
+                hello = await welcome(ws)
+                s.drain()
+                await s.close_clients()
+                with pytest.raises(ConnectionClosed):
+                    while True:
+                        await recv(ws)
+                return hello, ws.close_code, ws.close_reason
+
+    hello, code, reason = run(scenario())
+    assert hello["server"] == "replica-a"
+    assert code == 1012 and reason.startswith("draining")

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
+import socket
 import sys
 
 from ..errors import ConfigError
-from ..live.config import ServeConfig, config_from_flags
+from ..live.config import DEFAULT_DRAIN_TIMEOUT, ServeConfig, config_from_flags
 from ._outputs import add_output_flags, output_options
 
 __all__ = ["register", "run", "config_from_args"]
@@ -39,7 +41,13 @@ Outputs for the default stream (more per stream with --config):
 Everything binds 127.0.0.1 unless an address says otherwise. A WebSocket
 beyond loopback needs --token (or DAM_LIVE_TOKEN), and OSC input beyond
 loopback is refused (it has no authentication), unless you pass
---insecure-public-bind. Stop with Ctrl-C (or SIGTERM).
+--insecure-public-bind. Ctrl-C stops at once. SIGTERM drains, as a replica
+behind a load balancer should: new connections are refused (GET /readyz on
+the WebSocket port answers 503; GET /healthz stays 200), the streams finish
+what they were given (at most --drain-timeout seconds), then WebSocket
+clients are closed with code 1012 so that they reconnect, to another
+replica; a second SIGTERM stops at once. deploy/ has an HAProxy
+configuration and Kubernetes manifests for several replicas.
 
 examples:
   dam-live serve
@@ -94,6 +102,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     safety.add_argument("--max-clients", type=int, help="WebSocket clients at once (default: 8)")
     safety.add_argument("--max-message-bytes", type=int, help="largest inbound message (default: 65536)")
     safety.add_argument("--events-per-second", type=float, help="phoneme events per second per client (default: 200)")
+    replica = parser.add_argument_group("running as one of several replicas (deploy/)")
+    replica.add_argument(
+        "--drain-timeout", type=float, default=DEFAULT_DRAIN_TIMEOUT, metavar="S",
+        help="on SIGTERM, wait at most S seconds for the streams to finish speaking before closing the "
+        f"WebSocket clients (code 1012: reconnect) (default: {DEFAULT_DRAIN_TIMEOUT:g})",
+    )
+    replica.add_argument(
+        "--instance", metavar="NAME",
+        help="this replica's name, sent in every WebSocket welcome as \"server\" (default: the host name)",
+    )
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     parser.set_defaults(handler=run)
 
@@ -123,11 +141,16 @@ async def _serve(args: argparse.Namespace, config: ServeConfig) -> int:
     from ..live.inputs import OscInSource
     from ..live.server import build_server
 
+    if not (math.isfinite(args.drain_timeout) and args.drain_timeout >= 0):
+        raise ConfigError(f"--drain-timeout must be >= 0 seconds, got {args.drain_timeout!r}")
     server = build_server(config, clock=MonotonicClock(), stdin=args.stdin)
+    if server.ws is not None:
+        server.ws.instance = args.instance if args.instance else socket.gethostname()
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    handlers = {signal.SIGINT: server.stop, signal.SIGTERM: lambda: server.drain(args.drain_timeout)}
+    for sig, handler in handlers.items():
         try:
-            loop.add_signal_handler(sig, server.stop)
+            loop.add_signal_handler(sig, handler)
         except (NotImplementedError, RuntimeError):  # not on this platform / thread
             pass
     try:
@@ -166,5 +189,6 @@ async def _serve(args: argparse.Namespace, config: ServeConfig) -> int:
             "rejected": stats["counters"].get("rejected", 0),
             "errors": stats["errors"],
         }
-        print(f"dam-live serve: stopped {json.dumps(summary)}", file=sys.stderr, flush=True)
+        how = "drained" if server.draining else "stopped"
+        print(f"dam-live serve: {how} {json.dumps(summary)}", file=sys.stderr, flush=True)
     return 0

@@ -62,6 +62,7 @@ from ..errors import ConfigError
 from ..wire.messages import MAX_OFFSET
 
 __all__ = [
+    "DEFAULT_DRAIN_TIMEOUT",
     "OUTPUT_TYPES",
     "DEFAULT_PORTS",
     "OutputConfig",
@@ -77,6 +78,8 @@ __all__ = [
 ]
 
 OUTPUT_TYPES = ("vmc", "vrchat", "livelink", "vts", "ws")
+#: Seconds a draining server (``serve`` on SIGTERM) waits for its streams to finish speaking.
+DEFAULT_DRAIN_TIMEOUT = 30.0
 DEFAULT_PORTS = {"vmc": 39539, "vrchat": 9000, "livelink": 11111, "vts": 8001, "ws": 8765, "osc_in": 9100}
 _TOP_KEYS = {"fps", "lookahead", "ws", "token", "osc_in", "limits", "streams", "insecure_public_bind"}
 _LIMIT_KEYS = {"max_message_bytes", "max_events", "events_per_second", "messages_per_second", "max_clients",

@@ -55,7 +55,7 @@ import logging
 import math
 import os
 from collections import Counter, OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
@@ -111,6 +111,9 @@ DEFAULT_EVENTS_PER_SECOND = 200.0
 DEFAULT_EVENT_BURST = 2048.0
 #: Events starting more than this many seconds after now are rejected.
 DEFAULT_MAX_AHEAD = 300.0
+#: Seconds after its last phoneme a stream's mouth takes to settle (the default
+#: model's silences settle over 0.4 s): a draining server waits for it.
+SETTLE_SECONDS = 0.5
 #: Phoneme instances held per stream (see StreamBank); generous, so a whole
 #: paragraph can be sent ahead at once.
 DEFAULT_CAPACITY = 512
@@ -628,13 +631,33 @@ class LiveRunner:
         else:
             sources[target.row] = source
 
+    def speaking(self, now: float) -> list[str]:
+        """The streams with speech still to show at clock time *now*: an
+        event that ends less than :data:`SETTLE_SECONDS` before the frame
+        they show now (the mouth is still closing), an onset-only event
+        still open, or audio being recognised (a draining server waits for
+        these to finish)."""
+        s_now = self.stream_time(now)
+        busy = []
+        for stream in self.streams:
+            mouth_now = s_now - self.lookahead - stream.offset
+            if ((stream.last_time is not None and stream.last_time + SETTLE_SECONDS > mouth_now)
+                    or stream.evaluator.has_open_event or stream.name in self._audio_in):
+                busy.append(stream.name)
+        return busy
+
     def rest_frame(self, stream: str | None = None) -> np.ndarray:
         """The model's rest pose [shape=(C,)] for *stream*."""
         return np.array(self._stream(stream).spec.model.rest_pose, dtype=np.float64)
 
     # -- input -------------------------------------------------------------------
-    def handle_text(self, data: str | bytes, *, now: float, client: Any = "local") -> list[str]:
+    def handle_text(
+        self, data: str | bytes, *, now: float, client: Any = "local", stream: str | None = None
+    ) -> list[str]:
         """Handle one inbound message; returns the replies to send back.
+
+        *stream* is where a message without ``"stream"`` goes (the client's
+        ``?stream=NAME``); default the first stream.
 
         Never raises: every problem becomes an error reply (see
         :data:`~dam_live.wire.messages.ERROR_CODES`) or, for repeated
@@ -660,6 +683,8 @@ class LiveRunner:
                 error, client, wire_messages.message_id_of(data, max_bytes=self.max_message_bytes), now
             )
         self._precharged = estimate
+        if stream is not None and getattr(message, "stream", stream) is None:
+            message = replace(message, stream=stream)
         try:
             return self.handle_message(message, now=now, client=client)
         finally:

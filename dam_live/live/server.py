@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import os
 import sys
 import time
@@ -51,7 +52,7 @@ from ..errors import ConfigError
 from ..model import load_default_model, load_model
 from ..wire.messages import Message
 from .clock import DEFAULT_FPS, Clock, MonotonicClock
-from .config import OutputConfig, ServeConfig, is_loopback
+from .config import DEFAULT_DRAIN_TIMEOUT, OutputConfig, ServeConfig, is_loopback
 from .inputs import OscInSource, StdinSource
 from .outputs import (
     Datagrams,
@@ -159,6 +160,7 @@ class LiveServer:
         self._senders_of: dict[Any, list] = {}
         runner.transport_stats = self.transport_stats
         self._stopping = False
+        self._drain_deadline: float | None = None
         self._wake: asyncio.Event | None = None
         #: Seconds of work (step, emit, delivery, on_tick) of the latest
         #: ticks: wall clock, and CPU time of the loop's thread (what other
@@ -167,11 +169,12 @@ class LiveServer:
         self.tick_cpu_seconds: deque = deque(maxlen=4096)
 
     # -- inbound ------------------------------------------------------------------
-    def handle(self, data: str | bytes | Message, client: Any = "local") -> list[str]:
-        """Inbound hook for every transport: a message in, replies out."""
+    def handle(self, data: str | bytes | Message, client: Any = "local", stream: str | None = None) -> list[str]:
+        """Inbound hook for every transport: a message in, replies out
+        (*stream*: where text messages without ``"stream"`` go)."""
         now = self.clock.now()
         if isinstance(data, (str, bytes, bytearray, memoryview)):
-            return self.runner.handle_text(data, now=now, client=client)
+            return self.runner.handle_text(data, now=now, client=client, stream=stream)
         return self.runner.handle_message(data, now=now, client=client)
 
     # -- outbound -----------------------------------------------------------------
@@ -302,7 +305,11 @@ class LiveServer:
         if self.ws is not None:
             # The runner's event budget is per address, like the transport's:
             # a reconnect, or a second connection, gets no fresh burst.
-            self.ws.on_message = lambda client_id, text: self.handle(text, f"ws:{self.ws.client_address(client_id)}")
+            self.ws.on_message = lambda client_id, text: self.handle(
+                text, f"ws:{self.ws.client_address(client_id)}", self.ws.client_stream(client_id)
+            )
+            if self.ws.streams is None:
+                self.ws.streams = tuple(self.runner.by_name)  # ?stream= must name one of them
             await self.ws.start()
             self.deliver([(output, payload) for output in self.ws_outputs for payload in output.control()])
         for source in self.sources:
@@ -314,9 +321,49 @@ class LiveServer:
         if self._wake is not None:
             self._wake.set()
 
+    def drain(self, timeout: float = DEFAULT_DRAIN_TIMEOUT) -> None:
+        """End gracefully, as a replica behind a load balancer should (safe
+        from signal handlers; ``serve`` calls it on SIGTERM).
+
+        New WebSocket connections are refused (HTTP 503; ``/readyz`` answers
+        503, so the balancer stops sending any) while :meth:`run` goes on
+        ticking until every stream has shown the speech it was given
+        (:meth:`LiveRunner.speaking`), or *timeout* seconds; then the
+        WebSocket clients are closed with code 1012 (reconnect: to another
+        replica) and :meth:`run` returns. A second call stops at once.
+        """
+        if self._drain_deadline is not None:
+            self.stop()
+            return
+        if not (math.isfinite(timeout) and timeout >= 0):
+            raise ConfigError(f"drain timeout must be >= 0 seconds, got {timeout!r}")
+        self._drain_deadline = self.clock.now() + timeout
+        if self.ws is not None:
+            self.ws.drain()
+        logger.info("draining: no new connections; finishing what the streams have to say (at most %g s)", timeout)
+        if self._wake is not None:
+            self._wake.set()
+
+    @property
+    def draining(self) -> bool:
+        """:meth:`drain` was called."""
+        return self._drain_deadline is not None
+
+    async def _drained(self, now: float) -> bool:
+        """While draining: True once the streams are done (or the time is up)
+        and the WebSocket clients were told to reconnect elsewhere."""
+        speaking = self.runner.speaking(now)
+        if speaking and now < self._drain_deadline:
+            return False
+        if speaking:
+            logger.warning("drain timeout: streams %s were still speaking", ", ".join(speaking))
+        if self.ws is not None:
+            await self.ws.close_clients()
+        return True
+
     async def run(self, *, duration: float | None = None, until: Any = None) -> None:
-        """Tick until :meth:`stop`, *duration* seconds of clock time, or
-        ``until()`` returns True (checked every tick)."""
+        """Tick until :meth:`stop`, *duration* seconds of clock time,
+        ``until()`` returns True (checked every tick), or a :meth:`drain` ends."""
         self._wake = asyncio.Event()
         end = None if duration is None else self.clock.now() + duration
         runner = self.runner
@@ -338,6 +385,8 @@ class LiveServer:
                     self.tick_cpu_seconds.append(time.thread_time() - cpu_started)
                     if until is not None and until():
                         break
+                if self._drain_deadline is not None and await self._drained(now):
+                    break
                 deadline = runner.next_due()
                 if end is not None:
                     deadline = min(deadline, end)

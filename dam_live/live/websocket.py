@@ -33,6 +33,13 @@ Connecting
     authentication the server sends ``{"type": "welcome", "client": id,
     "format": ...}`` and then the current channels message, if any.
     Beyond *max_clients*, handshakes get HTTP 503.
+    ``?stream=NAME`` names the stream the client's messages without
+    ``"stream"`` drive (and a load balancer can route by it).
+
+Replicas
+    ``GET /healthz`` and ``GET /readyz`` on the same port answer plain HTTP
+    for load balancers; :meth:`FrameServer.drain` and
+    :meth:`FrameServer.close_clients` end a replica gracefully.
 
 Inbound messages
     Every text message must be a JSON object. ``hello`` is handled here;
@@ -82,6 +89,7 @@ __all__ = [
     "FORMATS",
     "CLOSE_POLICY_VIOLATION",
     "CLOSE_TRY_AGAIN_LATER",
+    "CLOSE_SERVICE_RESTART",
     "MessageHook",
     "FrameServer",
 ]
@@ -93,6 +101,8 @@ DEFAULT_PORT = 8765
 FORMATS = ("json", "binary")
 CLOSE_POLICY_VIOLATION = 1008
 CLOSE_TRY_AGAIN_LATER = 1013
+#: The server drains (a replica going away): reconnect, to another replica.
+CLOSE_SERVICE_RESTART = 1012
 #: Frames larger than this multiple of max_message_size close the connection.
 _HARD_LIMIT_FACTOR = 4
 #: Refusals of messages that are not even read: counted as inbound_dropped.
@@ -104,7 +114,8 @@ MessageHook = Callable[[int, str], "Iterable[str] | Awaitable[Iterable[str]] | N
 class _Client:
     """Per-connection state: the latest-frame slot and the control queue."""
 
-    __slots__ = ("id", "ws", "format", "authenticated", "frame", "control", "wake", "bucket", "address", "gone")
+    __slots__ = ("id", "ws", "format", "authenticated", "frame", "control", "wake", "bucket", "address", "gone",
+                 "stream")
 
     def __init__(self, client_id: int, ws: Any, fmt: str, bucket: TokenBucket | None) -> None:
         self.id = client_id
@@ -117,6 +128,7 @@ class _Client:
         self.bucket = bucket  # inbound messages; None: no limit
         self.address: Any = None  # the peer's IP address
         self.gone = False  # the connection ended: the writer stops
+        self.stream: str | None = None  # ?stream=NAME: where its messages without "stream" go
 
 
 def _address(connection: Any) -> Any:
@@ -175,6 +187,19 @@ class FrameServer:
         buffer). None: never.
     clock : Clock, default MonotonicClock()
         For the inbound rate limit (a ManualClock in tests).
+    streams : sequence of str, optional
+        The stream names a ``?stream=NAME`` in the URL may give (another
+        name gets HTTP 404 at the handshake); None: any.
+    instance : str, optional
+        This server's name among replicas, sent in every ``welcome`` as
+        ``"server"`` (which replica a load balancer chose).
+
+    Beside the WebSocket, the port answers plain HTTP ``GET /healthz``
+    (200 while the server runs: liveness) and ``GET /readyz`` (200 while it
+    takes connections, 503 while it drains: readiness), without a token,
+    for load balancers and orchestrators. :meth:`drain` refuses new
+    connections; :meth:`close_clients` ends the ones left with a code that
+    tells them to reconnect (1012).
     """
 
     def __init__(
@@ -199,6 +224,8 @@ class FrameServer:
         close_timeout: float = 2.0,
         stall_timeout: float | None = 10.0,
         clock: Clock | None = None,
+        streams: Iterable[str] | None = None,
+        instance: str | None = None,
     ) -> None:
         if default_format not in FORMATS:
             raise ConfigError(f"default_format must be one of {FORMATS}, got {default_format!r}")
@@ -237,6 +264,9 @@ class FrameServer:
         self.ping_interval = ping_interval
         self.close_timeout = close_timeout
         self.stall_timeout = stall_timeout
+        self.streams = None if streams is None else tuple(streams)
+        self.instance = instance
+        self.draining = False
         self._clock = clock if clock is not None else MonotonicClock()
         self._clients: dict[int, _Client] = {}
         self._buckets: OrderedDict[Any, TokenBucket] = OrderedDict()  # inbound budget per address
@@ -450,6 +480,11 @@ class FrameServer:
             self._buckets.move_to_end(address)
         return bucket
 
+    def client_stream(self, client_id: int) -> str | None:
+        """The stream a client named in its URL (``?stream=NAME``), or None."""
+        client = self._clients.get(client_id)
+        return None if client is None else client.stream
+
     def client_address(self, client_id: int) -> Any:
         """The IP address of a connected client (None when unknown or gone)."""
         client = self._clients.get(client_id)
@@ -476,8 +511,46 @@ class FrameServer:
             return "too many connections waiting to authenticate from this address"
         return None
 
+    def drain(self) -> None:
+        """Take no new connections (HTTP 503, and ``/readyz`` says 503) while
+        the ones open go on; :meth:`close_clients` ends them."""
+        self.draining = True
+
+    async def close_clients(self, code: int = CLOSE_SERVICE_RESTART, reason: str = "draining: reconnect") -> None:
+        """Close every connection with *code* (default 1012, service restart:
+        clients reconnect, through a load balancer to another replica)."""
+        clients = list(self._clients.values())
+        for client in clients:
+            if self._buffered(client) >= self.write_limit:
+                self._abort(client)  # it stopped reading: no closing handshake to wait for
+        closing = [asyncio.ensure_future(c.ws.close(code, reason)) for c in clients if not c.gone]
+        if closing:
+            await asyncio.wait(closing, timeout=self.close_timeout + 1.0)
+
+    def _health(self, connection: Any, path: str) -> Any:
+        """The answer to ``GET /healthz`` or ``/readyz``; None for any other path."""
+        if path == "/healthz":
+            return connection.respond(HTTPStatus.OK, "ok\n")
+        if path == "/readyz":
+            if self.draining:
+                return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "draining\n")
+            return connection.respond(HTTPStatus.OK, "ready\n")
+        return None
+
     def _process_request(self, connection: Any, request: Any) -> Any:
+        health = self._health(connection, urlsplit(request.path).path)
+        if health is not None:
+            return health
+        if self.draining:
+            self.rejected += 1
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "draining: connect to another replica\n")
         query = self._query(request.path)
+        stream = query.get("stream")
+        if stream is not None and self.streams is not None and stream not in self.streams:
+            self.rejected += 1
+            return connection.respond(
+                HTTPStatus.NOT_FOUND, f"unknown stream {stream[:64]!r}; this server has {', '.join(self.streams)}\n"
+            )
         if self.token is not None and "token" in query and not self._token_ok(query["token"]):
             self.rejected += 1
             return connection.respond(HTTPStatus.UNAUTHORIZED, "bad token\n")
@@ -498,6 +571,7 @@ class FrameServer:
         address = _address(ws)
         client = _Client(self._next_id, ws, fmt if fmt in FORMATS else self.default_format, self._bucket_of(address))
         client.address = address
+        client.stream = query.get("stream")
         self._next_id += 1
         self._clients[client.id] = client
         writer = asyncio.create_task(self._writer(client))
@@ -543,7 +617,7 @@ class FrameServer:
 
     def _authenticate(self, client: _Client) -> None:
         client.authenticated = True
-        self._queue(client, encode_welcome(client.id, format=client.format))
+        self._queue(client, encode_welcome(client.id, format=client.format, server=self.instance))
         if self._channels_message is not None:
             self._queue(client, self._channels_message)
 

@@ -485,9 +485,13 @@ def encode_error(code: str, message: str) -> str:
     return _dumps({"type": ERROR_TYPE, "code": str(code), "message": str(message)})
 
 
-def encode_welcome(client_id: int, *, format: str) -> str:
-    """The reply to a successful hello: ``{"type":"welcome","client":id,"format":..}``."""
-    return _dumps({"type": WELCOME_TYPE, "client": int(client_id), "format": str(format)})
+def encode_welcome(client_id: int, *, format: str, server: str | None = None) -> str:
+    """The reply to a successful hello: ``{"type":"welcome","client":id,"format":..}``,
+    and ``"server"``: the replica's name, when it has one."""
+    message = {"type": WELCOME_TYPE, "client": int(client_id), "format": str(format)}
+    if server is not None:
+        message["server"] = str(server)
+    return _dumps(message)
 
 
 def encode_binary_frame(
