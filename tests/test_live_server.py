@@ -365,7 +365,8 @@ def test_every_kind_of_bad_input_is_answered_and_frames_keep_coming(model):
     assert codes["hello_token"] == "unauthorized"
     assert codes["too_many_clients"] == 503
     expected = {
-        "bad_json": "bad_json", "not_object": "bad_message", "unknown_type": "unknown_type",
+        # not an object: the runner's own answer (the transport parses only what may be a hello)
+        "bad_json": "bad_json", "not_object": "not_object", "unknown_type": "unknown_type",
         "wrong_type": "bad_field", "nan": "bad_time", "unknown_phoneme": "unknown_phoneme",
         "out_of_order": "out_of_order", "too_large": "too_large", "unknown_stream": "unknown_stream",
         "too_many_events": "too_many_events", "binary": "binary_not_accepted", "backwards": "time_backwards",

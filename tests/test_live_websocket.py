@@ -593,3 +593,39 @@ def test_close_clients_tells_them_to_reconnect_with_1012_and_the_welcome_names_t
     hello, code, reason = run(scenario())
     assert hello["server"] == "replica-a"
     assert code == 1012 and reason.startswith("draining")
+
+
+def test_a_hook_that_parses_gets_every_message_but_a_hello_unparsed():
+    # The runner parses (once, after its budget): the transport parses only what may be a hello,
+    # including one spelt with escapes.
+    got = []
+
+    def hook(client_id, text):
+        got.append(text)
+        return []
+
+    async def scenario():
+        async with server(on_message=hook, hook_parses=True, token="s3cret") as s:
+            async with connect(f"ws://127.0.0.1:{s.port}/") as ws:
+                await ws.send('{"type": "\\u0068ello", "token": "s3cret"}')
+                await welcome(ws)
+                for text in ("{not json", "[1, 2]", '{"type": "ping"}'):
+                    await ws.send(text)
+                await until(lambda: len(got) == 3)
+                await ws.send('{"type": "hello", "token": "s3cret", "format": "binary"}')
+                return (await welcome(ws))["format"]
+
+    assert run(scenario()) == "binary"
+    assert got == ["{not json", "[1, 2]", '{"type": "ping"}']
+
+
+def test_the_nesting_check_finds_runs_of_opened_brackets_and_passes_a_big_batch():
+    # It replaced a regular expression that took 1.5 ms on this 30 kB batch (floods of batches then
+    # starved the frame clock); its speed is in the closing note of issue 14, not asserted here.
+    from dam_live.bench.attack import _batch_text
+    from dam_live.wire.messages import _nested_too_deeply
+
+    assert not _nested_too_deeply(_batch_text(512, 100.0))
+    assert _nested_too_deeply("[ {\n" * 16 + "[" * 16) and _nested_too_deeply("{" * 40)
+    assert not _nested_too_deeply("[ " * 31 + "1")
+    assert _nested_too_deeply('["' + "[" * 40 + '"]')  # inside a string too, as the old check: no message has that

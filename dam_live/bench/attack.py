@@ -33,6 +33,7 @@ import asyncio
 import json
 import multiprocessing
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -191,7 +192,8 @@ def measure_attacks(*, quick: bool = False, progress=None) -> dict[str, Any]:
         }
         return results
     finally:
-        proc.terminate()
+        # SIGINT stops at once; SIGTERM would drain, waiting for the attackers' far-ahead events.
+        proc.send_signal(signal.SIGINT)
         try:
             proc.wait(10)
         except subprocess.TimeoutExpired:

@@ -23,7 +23,9 @@ Cohen-Massaro's fit beside the first, on the same utterances) and --live
 (dam-live listen's sound-to-mouth latency on GRID audio played in real
 time, beside the volume lip flap's) and --attack (a good client's largest
 frame gap and lost words while other clients flood, nest and squat,
-beside the same client with no attack).
+beside the same client with no attack) and --soak SECONDS (a long run at
+--soak-streams speaking streams with VMC and WebSocket output: frames per
+second per minute, lost utterances, memory growth).
 """
 
 
@@ -46,6 +48,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--listen", action="store_true",
         help="also measure dam-live listen's sound-to-mouth latency (GRID audio played in real time)",
     )
+    parser.add_argument(
+        "--soak", type=float, metavar="SECONDS",
+        help="also run a soak of this many seconds (the issue's: 3600) and report fps per minute, lost "
+        "utterances and RSS growth after the first minute",
+    )
+    parser.add_argument("--soak-streams", type=int, default=1000, metavar="N",
+                        help="speaking streams of the soak (default: 1000)")
+    parser.add_argument("--soak-interval", type=float, default=60.0, metavar="SECONDS",
+                        help="seconds per reported interval of the soak (default: 60)")
     parser.add_argument("--data", metavar="DIR", help="training data folder for --train")
     parser.set_defaults(handler=run)
 
@@ -76,6 +87,12 @@ def run(args: argparse.Namespace) -> int:
         from ..bench.attack import measure_attacks
 
         results["attack"] = measure_attacks(quick=args.quick, progress=progress)
+    if args.soak is not None:
+        progress(f"soak: {args.soak_streams} streams for {args.soak:g} s")
+        from ..bench.soak import run_soak
+
+        results["soak"] = run_soak(args.soak, streams=args.soak_streams, interval=args.soak_interval,
+                                   progress=progress)
     if args.json:
         print(json.dumps(results, indent=1))
     else:
@@ -116,6 +133,10 @@ def _print_table(results: dict, indent: str = "") -> None:
         if isinstance(value, dict):
             print(f"{indent}{key}:")
             _print_table(value, indent + "  ")
+        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+            for i, entry in enumerate(value, 1):  # e.g. the soak's intervals
+                print(f"{indent}{key} {i}:")
+                _print_table(entry, indent + "  ")
         elif isinstance(value, float):
             print(f"{indent}{key:48s} {value:,.6g}")
         else:

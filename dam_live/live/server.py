@@ -75,6 +75,9 @@ from .websocket import FrameServer
 
 __all__ = ["LiveServer", "build_server", "build_stream_specs", "build_output", "make_frame_server"]
 
+#: Seconds before a tick is due from which inbound WebSocket messages wait for it.
+TICK_MARGIN = 0.002
+
 logger = logging.getLogger(__name__)
 
 #: Config limits that are the runner's (the others are the WebSocket server's).
@@ -162,6 +165,7 @@ class LiveServer:
         self._stopping = False
         self._drain_deadline: float | None = None
         self._wake: asyncio.Event | None = None
+        self._next_tick: asyncio.Future | None = None  # done when the next tick has run (while run() runs)
         #: Seconds of work (step, emit, delivery, on_tick) of the latest
         #: ticks: wall clock, and CPU time of the loop's thread (what other
         #: processes on the machine cannot inflate).
@@ -176,6 +180,17 @@ class LiveServer:
         if isinstance(data, (str, bytes, bytearray, memoryview)):
             return self.runner.handle_text(data, now=now, client=client, stream=stream)
         return self.runner.handle_message(data, now=now, client=client)
+
+    def _inbound_gate(self) -> Any:
+        """What an inbound WebSocket message waits for before it is handled:
+        the next tick, when one is due (within :data:`TICK_MARGIN`), so that
+        a burst of messages, all ready at once, cannot hold a frame back;
+        None (go ahead) otherwise, or when :meth:`run` is not running."""
+        if self._next_tick is None or self._next_tick.done():
+            return None
+        if self.clock.now() < self.runner.next_due() - TICK_MARGIN:
+            return None
+        return self._next_tick
 
     # -- outbound -----------------------------------------------------------------
     def tick(self, now: float | None = None) -> TickFrames | None:
@@ -310,6 +325,8 @@ class LiveServer:
             )
             if self.ws.streams is None:
                 self.ws.streams = tuple(self.runner.by_name)  # ?stream= must name one of them
+            self.ws.hook_parses = True  # the runner parses each message once, after its budget
+            self.ws.inbound_gate = self._inbound_gate
             await self.ws.start()
             self.deliver([(output, payload) for output in self.ws_outputs for payload in output.control()])
         for source in self.sources:
@@ -365,6 +382,8 @@ class LiveServer:
         """Tick until :meth:`stop`, *duration* seconds of clock time,
         ``until()`` returns True (checked every tick), or a :meth:`drain` ends."""
         self._wake = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        self._next_tick = loop.create_future()
         end = None if duration is None else self.clock.now() + duration
         runner = self.runner
         try:
@@ -376,6 +395,8 @@ class LiveServer:
                 cpu_started = time.thread_time()
                 result = self.tick(now)
                 if result is not None:
+                    ticked, self._next_tick = self._next_tick, loop.create_future()
+                    ticked.set_result(None)  # the inbound messages that waited for this tick go on
                     if self.on_tick is not None:
                         try:
                             self.on_tick(result)
@@ -397,6 +418,9 @@ class LiveServer:
                     task.cancel()
         finally:
             self._wake = None
+            waiting, self._next_tick = self._next_tick, None
+            if waiting is not None and not waiting.done():
+                waiting.set_result(None)
 
     async def close(self) -> None:
         """Stop the sources and the WebSocket server, close the UDP senders

@@ -193,6 +193,17 @@ class FrameServer:
     instance : str, optional
         This server's name among replicas, sent in every ``welcome`` as
         ``"server"`` (which replica a load balancer chose).
+    inbound_gate : callable, optional
+        Called before each inbound message is handled; when it returns an
+        awaitable, the message waits for it. The driver returns one while a
+        frame tick is due, so that inbound work, however much arrives at
+        once, runs between ticks and never in front of one.
+    hook_parses : bool, default False
+        *on_message* parses every message and answers bad JSON and
+        non-objects itself (the runner does, after charging its budget):
+        then only a message that may be a hello is parsed here, so a flood
+        of big messages costs one decode each, and none when the hook's
+        budget refuses them.
 
     Beside the WebSocket, the port answers plain HTTP ``GET /healthz``
     (200 while the server runs: liveness) and ``GET /readyz`` (200 while it
@@ -226,6 +237,8 @@ class FrameServer:
         clock: Clock | None = None,
         streams: Iterable[str] | None = None,
         instance: str | None = None,
+        hook_parses: bool = False,
+        inbound_gate: Callable[[], Awaitable[None] | None] | None = None,
     ) -> None:
         if default_format not in FORMATS:
             raise ConfigError(f"default_format must be one of {FORMATS}, got {default_format!r}")
@@ -266,6 +279,8 @@ class FrameServer:
         self.stall_timeout = stall_timeout
         self.streams = None if streams is None else tuple(streams)
         self.instance = instance
+        self.hook_parses = hook_parses
+        self.inbound_gate = inbound_gate
         self.draining = False
         self._clock = clock if clock is not None else MonotonicClock()
         self._clients: dict[int, _Client] = {}
@@ -583,6 +598,10 @@ class FrameServer:
             elif not await self._await_hello(client):
                 return
             async for message in ws:
+                if self.inbound_gate is not None:
+                    waiter = self.inbound_gate()
+                    if waiter is not None:  # a frame is due: it goes first
+                        await waiter
                 try:
                     self._on_inbound(client, message)
                 except Exception:  # a bug in our handling must not end the connection
@@ -689,7 +708,9 @@ class FrameServer:
             self.inbound_dropped += 1
             return
         try:
-            hello = check_transport_message(message, max_bytes=self.max_message_size)
+            hello = check_transport_message(
+                message, max_bytes=self.max_message_size, parse_all=not (self.hook_parses and self.on_message)
+            )
         except ProtocolError as error:
             if error.code in _UNREAD_CODES:
                 self.inbound_dropped += 1

@@ -43,7 +43,6 @@ and hands everything but hello on, as text, to the runner.
 from __future__ import annotations
 
 import json
-import re
 import math
 from dataclasses import dataclass
 from typing import Any, Sequence, Union
@@ -136,10 +135,24 @@ ERROR_CODES: dict[str, str] = {
     "forbidden": "the stream has a token of its own and the message does not carry it",
 }
 
-#: 32 or more brackets opened in a row (whitespace between allowed): no
-#: message of this protocol nests deeper than 4, and json would otherwise
-#: recurse through thousands of levels before failing.
-_DEEP_NESTING = re.compile(r"(?:[\[{]\s*){32}")
+#: Brackets opened in a row (JSON whitespace between allowed) that no message
+#: of this protocol has (none nests deeper than 4): refused before json
+#: recurses through them.
+_DEEP_NESTING = 32
+_OPENING = bytes.maketrans(b"{", b"[")
+_JSON_WHITESPACE = b" \t\n\r"
+
+
+def _nested_too_deeply(text: str) -> bool:
+    """Whether *text* opens :data:`_DEEP_NESTING` brackets in a row.
+
+    Linear and in C throughout (a regular expression took 1.5 ms on a 30 kB
+    batch, which let floods of batches starve the frame clock): brackets
+    become one kind, whitespace goes, and a run of them is a substring."""
+    if text.count("[") + text.count("{") < _DEEP_NESTING:
+        return False
+    squeezed = text.encode("utf-8", "surrogatepass").translate(_OPENING, _JSON_WHITESPACE)
+    return b"[" * _DEEP_NESTING in squeezed
 
 _dumps = json.JSONEncoder(ensure_ascii=False, separators=(",", ":"), allow_nan=False).encode
 
@@ -348,7 +361,7 @@ def parse_message(
             raise protocol_error("too_large", f"message is over the {max_bytes}-byte limit")
     else:
         raise protocol_error("bad_encoding", f"expected text, got {type(data).__name__}")
-    if _DEEP_NESTING.search(text):
+    if _nested_too_deeply(text):
         raise protocol_error("bad_json", "not valid JSON: nested too deeply")
     try:
         value = _decoder.decode(text.strip())
@@ -598,7 +611,9 @@ def _events(items: Sequence[Any], alphabet: str, max_events: int, *, single: boo
     return events
 
 
-def check_transport_message(data: Any, *, max_bytes: int | None = DEFAULT_MAX_MESSAGE_BYTES) -> HelloMessage | None:
+def check_transport_message(
+    data: Any, *, max_bytes: int | None = DEFAULT_MAX_MESSAGE_BYTES, parse_all: bool = True
+) -> HelloMessage | None:
     """The WebSocket transport's checks of one inbound message.
 
     Parameters
@@ -607,6 +622,11 @@ def check_transport_message(data: Any, *, max_bytes: int | None = DEFAULT_MAX_ME
         The message as received (a binary WebSocket message is bytes).
     max_bytes : int or None, default 65536
         Longest accepted message in UTF-8 bytes; None: no limit.
+    parse_all : bool, default True
+        False when what the transport hands on is parsed anyway (the
+        runner's :func:`parse_message`, which answers ``bad_json`` and
+        ``not_object`` itself): only a text that may be a hello is parsed
+        here, so a message is decoded once, after the runner's budget.
 
     Returns
     -------
@@ -630,8 +650,12 @@ def check_transport_message(data: Any, *, max_bytes: int | None = DEFAULT_MAX_ME
         len(data) > max_bytes or (4 * len(data) > max_bytes and len(data.encode("utf-8")) > max_bytes)
     ):
         raise protocol_error("too_large", f"messages are limited to {max_bytes} bytes")
-    if _DEEP_NESTING.search(data):  # refused before json recurses through it (a CPU attack)
+    if _nested_too_deeply(data):  # refused before json recurses through it (a CPU attack)
         raise protocol_error("bad_json", "not JSON: nested too deeply")
+    if not parse_all and HelloMessage.type not in data and "\\u" not in data:
+        # Not a hello (one spelt with escapes is parsed below): the runner parses it,
+        # once, after its event budget has been charged, and answers what is wrong.
+        return None
     try:
         value = json.loads(data)
     except RecursionError:  # "[" * 30000 fits the size limit; json recurses per level
