@@ -77,6 +77,8 @@ def test_config_file_with_relative_paths(tmp_path):
         ({"streams": [{"nmae": "a"}]}, "unknown key"),
         ({"streams": [{"outputs": [{"type": "fax"}]}]}, "type"),
         ({"streams": [{"outputs": [{"type": "vmc", "bundled": "yes"}]}]}, "bundled"),
+        ({"streams": [{"outputs": [{"type": "vmc", "max_datagram": 100000}]}]}, "max_datagram"),
+        ({"streams": [{"outputs": [{"type": "vmc", "max_datagram": 1472.5}]}]}, "max_datagram"),
         ({"streams": [{"outputs": [{"type": "vmc", "address": "x:0"}]}]}, "port"),
         ({"streams": [{"outputs": [{"type": "ws", "port": 1}]}]}, "unknown key"),
         ({"streams": [{"offset": "late"}]}, "number"),

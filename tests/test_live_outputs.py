@@ -30,7 +30,7 @@ from dam_live.wire.frames import (
     encode_channels_message,
 )
 from dam_live.wire.livelink import decode_livelink
-from dam_live.wire.vmc import encode_blend_frame
+from dam_live.wire.vmc import DEFAULT_MAX_DATAGRAM, LOOPBACK_MAX_DATAGRAM, encode_blend_frame
 from dam_live.wire.vrchat import VRChatParameterEncoder
 
 
@@ -129,7 +129,12 @@ def test_vmc_send_group_equals_the_per_stream_send(rng, bundled):
     assert sorted((id(o), p.stream) for o, p in pairs) == sorted(expected)
     for output, payload in pairs:
         assert payload == expected[id(output), payload.stream]
-    assert expected[id(outputs[0]), "a"].datagrams == encode_blend_frame(ARKIT_NAMES, values[0], bundled=bundled)
+    # to a loopback host, a frame is one bundle, as the VMC reference sender makes it
+    assert outputs[0].max_datagram == LOOPBACK_MAX_DATAGRAM
+    assert expected[id(outputs[0]), "a"].datagrams == encode_blend_frame(
+        ARKIT_NAMES, values[0], bundled=bundled, max_datagram=LOOPBACK_MAX_DATAGRAM
+    )
+    assert len(expected[id(outputs[0]), "a"].datagrams) == (1 if bundled else len(ARKIT_NAMES) + 1)
     with pytest.raises(KeyError):  # an unbound stream: raises before returning anything
         VmcOutput.send_group([(outputs[2], 0, "zzz")], np.zeros(1), 0, values[:1])
 
@@ -169,3 +174,11 @@ def test_console_output_shows_bars_every_few_frames():
     assert isinstance(line, TextLine)
     assert line.text.startswith("t=  0.15s  AE  JawOpen ##########           0.50  MouthClose ")
     assert console.stats() == {"frames": 2}
+
+
+def test_vmc_to_another_host_splits_frames_to_fit_an_ethernet_datagram():
+    lan = VmcOutput(host="192.168.1.20", port=39539)
+    lan.bind("a", ARKIT_NAMES)
+    datagrams = lan.send("a", 0.0, 0, np.full(len(ARKIT_NAMES), 0.5)).datagrams
+    assert lan.max_datagram == DEFAULT_MAX_DATAGRAM and len(datagrams) == 2
+    assert all(len(d) <= DEFAULT_MAX_DATAGRAM for d in datagrams)

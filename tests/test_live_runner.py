@@ -366,7 +366,7 @@ def test_emit_returns_the_payloads_and_sends_nothing(model):
     shift = float(math.ceil(-first)) if first < 0 else 0.0  # whole seconds keep Live Link times >= 0
     for seq in range(30):
         a, b = by_output[id(vmc[0])][seq], by_output[id(vmc[1])][seq]
-        assert a == Datagrams("a", encode_blend_frame(ARKIT_NAMES, frames["a", seq][1]))
+        assert a == Datagrams("a", encode_blend_frame(ARKIT_NAMES, frames["a", seq][1], max_datagram=vmc[0].max_datagram))
         assert b == Datagrams("b", encode_blend_frame(ARKIT_NAMES, frames["b", seq][1], bundled=False))
         t, values = frames["a", seq]
         expected = LiveLinkEncoder(subject="a", fps=60).encode(values, t=t + shift)

@@ -34,7 +34,7 @@ from dam_live.train.handset import handset_model
 from dam_live.wire.frames import decode_audio_message, decode_binary_frame
 from dam_live.wire.livelink import decode_livelink
 from dam_live.wire.osc import decode_packet
-from dam_live.wire.vmc import encode_blend_frame
+from dam_live.wire.vmc import LOOPBACK_MAX_DATAGRAM, encode_blend_frame
 from peers import UdpReceiver, VmcReceiver
 from live_doubles import FPS, RecordingServer, batch, forbid_sockets, wait_until, write_two_stream_config
 
@@ -448,17 +448,18 @@ def test_vmc_outputs_of_many_streams_are_encoded_together_and_a_broken_one_is_is
         for i in range(3):
             runner.handle_text(batch(stream=f"s{i}"), now=0.0)
         run_ticks(live, 0, 20)
-        # 52 ARKit names: two bundles per frame, each stream from its own socket.
-        assert [live.transport_stats(o)["sent"] for o in good] == [40, 40, 40] and live.transport_stats(broken) == {}
-        assert [o.get("sent") for o in runner.stats()["outputs"] if o["kind"] == "vmc"] == [40, 40, 40, None]
+        # 52 ARKit names: one bundle per frame to loopback, each stream from its own socket.
+        assert [live.transport_stats(o)["sent"] for o in good] == [20, 20, 20] and live.transport_stats(broken) == {}
+        assert [o.get("sent") for o in runner.stats()["outputs"] if o["kind"] == "vmc"] == [20, 20, 20, None]
         for _ in range(100):  # loopback delivery is quick; bounded wait
-            if len(receiver.datagrams) >= 3 * 20 * 2:
+            if len(receiver.datagrams) >= 3 * 20:
                 break
             time.sleep(0.02)
         # Byte for byte what the per-frame encoder makes (loopback UDP may drop
         # a datagram when the receiving thread falls behind: not asserted).
-        expected = {d for stream, _, _, values in collect.frames for d in encode_blend_frame(ARKIT_NAMES, values)}
-        assert len(receiver.datagrams) > 60 and set(receiver.datagrams) <= expected
+        expected = {d for stream, _, _, values in collect.frames
+                    for d in encode_blend_frame(ARKIT_NAMES, values, max_datagram=LOOPBACK_MAX_DATAGRAM)}
+        assert len(receiver.datagrams) > 30 and set(receiver.datagrams) <= expected
         assert runner.stats()["counters"]["output_errors"] == 20
         assert any(m.address == "/VMC/Ext/Blend/Apply" for d in receiver.datagrams for m in decode_packet(d))
     finally:
@@ -533,3 +534,9 @@ def test_a_drain_finishes_the_speech_then_tells_clients_to_reconnect(model, time
     assert closed_at == pytest.approx(closes_at, abs=1.5 / FPS)
     if timeout > speech_end:
         assert times[-1] >= speech_end - 1 / FPS  # the whole word was shown before the close
+
+
+def test_a_vmc_output_s_datagram_size_comes_from_its_config():
+    config = config_from_dict({"streams": [{"outputs": [{"type": "vmc", "max_datagram": 1472}, {"type": "vmc", "port": 39540}]}]})
+    lan_sized, loopback = build_server(config, clock=ManualClock(0.0)).runner.outputs()
+    assert (lan_sized.max_datagram, loopback.max_datagram) == (1472, 65507)

@@ -75,7 +75,11 @@ def test_vmc_arkit_frame_reaches_python_osc(rng, bundled):
         values = retargeter.apply(rng.random(3))
         with UdpSender(port=port, name="vmc") as sender:
             assert sender.send_frame(encoded(VmcOutput(port=port, bundled=bundled), retargeter.targets, values))
-            assert sender.stats()["sent"] == VmcBlendEncoder(retargeter.targets, bundled=bundled).datagram_count
+            # to loopback a frame is one bundle (or one datagram per message, unbundled)
+            output = VmcOutput(port=port, bundled=bundled)
+            assert sender.stats()["sent"] == VmcBlendEncoder(
+                retargeter.targets, bundled=bundled, max_datagram=output.max_datagram
+            ).datagram_count == (1 if bundled else len(ARKIT_NAMES) + 1)
         pump(server, received, lambda r: any(a == "/VMC/Ext/Blend/Apply" for a, _ in r))
     finally:
         server.server_close()

@@ -38,7 +38,9 @@ bank. ``gain`` (default 1) multiplies a stream's retargeted weights before
 the clamp (mouth sensitivity). Output types and their keys:
 
 - ``vmc``: ``address`` (default 127.0.0.1:39539), ``bundled`` (true),
-  ``retarget`` (default: the stream's).
+  ``retarget`` (default: the stream's), ``max_datagram`` (bytes; default
+  65507 to a loopback address, where a frame is one bundle, 1472 to any
+  other, so bundles never fragment on a LAN).
 - ``vrchat``: ``address`` (127.0.0.1:9000), ``prefix`` ("FT/v2/"),
   ``retarget`` ("vrchat").
 - ``livelink``: ``address`` (127.0.0.1:11111), ``subject`` (the stream
@@ -86,7 +88,7 @@ _LIMIT_KEYS = {"max_message_bytes", "max_events", "events_per_second", "messages
                "max_audio_streams", "audio_rate"}
 _STREAM_KEYS = {"name", "model", "retarget", "target_prefix", "offset", "gain", "outputs", "token"}
 _OUTPUT_KEYS = {
-    "vmc": {"type", "address", "host", "port", "bundled", "retarget"},
+    "vmc": {"type", "address", "host", "port", "bundled", "retarget", "max_datagram"},
     "vrchat": {"type", "address", "host", "port", "prefix", "retarget"},
     "livelink": {"type", "address", "host", "port", "subject"},
     "vts": {"type", "address", "host", "port", "discover", "custom"},
@@ -344,6 +346,11 @@ def _output(item: Any, at: str, base: Path | None) -> OutputConfig:
             if not isinstance(item[key], bool):
                 raise ConfigError(f"{at}.{key}: expected true or false")
             out.options[key] = item[key]
+    if "max_datagram" in item:
+        size = item["max_datagram"]
+        if isinstance(size, bool) or not isinstance(size, int) or not 256 <= size <= 65507:
+            raise ConfigError(f"{at}.max_datagram: expected bytes in 256-65507 (1472 fits an Ethernet LAN)")
+        out.options["max_datagram"] = size
     for key in ("prefix", "subject"):
         if key in item:
             if not isinstance(item[key], str):

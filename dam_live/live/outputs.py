@@ -58,7 +58,7 @@ from ..wire.frames import (
     encode_channels_message,
 )
 from ..wire.livelink import LIVELINK_PORT, LiveLinkEncoder
-from ..wire.vmc import DEFAULT_MAX_DATAGRAM, MARIONETTE_PORT, VmcBlendEncoder, shared_encoder
+from ..wire.vmc import DEFAULT_MAX_DATAGRAM, LOOPBACK_MAX_DATAGRAM, MARIONETTE_PORT, VmcBlendEncoder, shared_encoder
 from ..wire.vrchat import DEFAULT_PARAMETER_PREFIX, VRCHAT_RECEIVE_PORT, VRChatParameterEncoder
 from ..wire.vts import DEFAULT_PORT as VTS_PORT
 from ..wire.vts import custom_parameters, mouth_parameters
@@ -231,7 +231,11 @@ class VmcOutput(UdpOutput):
     bundled : bool, default True
         False sends one datagram per message (VNyan's "don't bundle").
     target : retarget preset or mapping for this output (default: the stream's)
-    max_datagram : int, default 1472
+    max_datagram : int, optional
+        Largest datagram. Default: to a loopback host (the avatar app on the
+        same machine, the common case) 65,507, so a frame is one bundle, as
+        the VMC reference sender makes it (loopback never fragments); to
+        any other host 1,472, so bundles never fragment on an Ethernet LAN.
     rate : float, optional
         Maximum frames per second (the VMC "rate" option).
     """
@@ -245,10 +249,13 @@ class VmcOutput(UdpOutput):
         port: int = MARIONETTE_PORT,
         bundled: bool = True,
         target: Any = None,
-        max_datagram: int = DEFAULT_MAX_DATAGRAM,
+        max_datagram: int | None = None,
         rate: float | None = None,
     ) -> None:
         super().__init__(host=host, port=port, rate=rate)
+        if max_datagram is None:
+            loopback = host in ("localhost", "::1") or host.startswith("127.")
+            max_datagram = LOOPBACK_MAX_DATAGRAM if loopback else DEFAULT_MAX_DATAGRAM
         self.bundled, self.target, self.max_datagram = bundled, target, max_datagram
         self._encoders: dict[str, VmcBlendEncoder] = {}
 

@@ -484,6 +484,7 @@ def build_output(config: OutputConfig, *, fps: float = DEFAULT_FPS) -> Any:
     options = config.options
     if config.type == "vmc":
         return VmcOutput(host=config.host, port=config.port, bundled=options.get("bundled", True),
+                         max_datagram=options.get("max_datagram"),
                          target=options.get("retarget"))
     if config.type == "vrchat":
         return VRChatOutput(host=config.host, port=config.port, prefix=options.get("prefix", "FT/v2/"),

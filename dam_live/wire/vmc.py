@@ -44,6 +44,7 @@ __all__ = [
     "MARIONETTE_PORT",
     "PERFORMER_PORT",
     "DEFAULT_MAX_DATAGRAM",
+    "LOOPBACK_MAX_DATAGRAM",
     "APPLY_MESSAGE",
     "encode_blend_value",
     "encode_ok",
@@ -63,6 +64,8 @@ MARIONETTE_PORT = 39539
 PERFORMER_PORT = 39540
 #: Largest UDP payload that does not fragment on a 1,500-byte MTU LAN.
 DEFAULT_MAX_DATAGRAM = 1472
+#: The largest UDP payload (IPv4): on loopback, which never fragments, a frame is one bundle.
+LOOPBACK_MAX_DATAGRAM = 65507
 
 #: The encoded ``/VMC/Ext/Blend/Apply`` message (28 bytes).
 APPLY_MESSAGE = osc_string(BLEND_APPLY_ADDRESS) + osc_string(",")
