@@ -125,11 +125,19 @@ def limit_block(times, out, max_speed, last_time, last_frame) -> None:
     last_time : np.ndarray [shape=(1,), float64], the previous frame's time (NaN: none)
     last_frame : np.ndarray [shape=(C,), float64], the previous frame
     """
-    arrays = (("times", times, np.float64, 1), ("out", out, np.float64, 2),
-              ("last_time", last_time, np.float64, 1), ("last_frame", last_frame, np.float64, 1))
-    _check_limit(arrays, max_speed, len(times) == len(out) and len(last_time) == 1
-                 and len(last_frame) == out.shape[1])
-    _limit_block(times, out, float(max_speed), last_time, last_frame)
+    try:  # the lengths the kernel trusts; the rest is the signature's business (per frame: no more)
+        ok = (len(times) == len(out) and len(last_time) == 1 and len(last_frame) == out.shape[1]
+              and max_speed > 0)
+    except (AttributeError, IndexError, TypeError):
+        ok = False
+    if ok:
+        try:
+            _limit_block(times, out, max_speed, last_time, last_frame)
+            return
+        except TypeError:
+            pass
+    _check_limit((("times", times, np.float64, 1), ("out", out, np.float64, 2),
+                  ("last_time", last_time, np.float64, 1), ("last_frame", last_frame, np.float64, 1)), max_speed)
 
 
 def limit_streams(times, out, max_speed, last_time, last_frame) -> None:
@@ -144,24 +152,31 @@ def limit_streams(times, out, max_speed, last_time, last_frame) -> None:
     last_time : np.ndarray [shape=(S,), float64] (NaN: the stream has no frame yet)
     last_frame : np.ndarray [shape=(S, C), float64]
     """
-    arrays = (("times", times, np.float64, 1), ("out", out, np.float64, 2),
-              ("last_time", last_time, np.float64, 1), ("last_frame", last_frame, np.float64, 2))
-    _check_limit(arrays, max_speed, len(times) == len(out) == len(last_time) == len(last_frame)
-                 and last_frame.shape[1:] == out.shape[1:])
-    _limit_streams(times, out, float(max_speed), last_time, last_frame)
+    try:
+        ok = (len(times) == len(out) == len(last_time) == len(last_frame)
+              and last_frame.shape[1:] == out.shape[1:] and max_speed > 0)
+    except (AttributeError, IndexError, TypeError):
+        ok = False
+    if ok:
+        try:
+            _limit_streams(times, out, max_speed, last_time, last_frame)
+            return
+        except TypeError:
+            pass
+    _check_limit((("times", times, np.float64, 1), ("out", out, np.float64, 2),
+                  ("last_time", last_time, np.float64, 1), ("last_frame", last_frame, np.float64, 2)), max_speed)
 
 
-def _check_limit(arrays, max_speed, lengths_agree) -> None:
-    """The checks numba cannot make for the speed-limit kernels: types, then lengths."""
+def _check_limit(arrays, max_speed) -> None:
+    """Raise the error that explains why a speed-limit kernel call was refused."""
+    if isinstance(max_speed, _BOOL) or not isinstance(max_speed, _REAL) or not max_speed > 0:
+        raise ModelError(f"max_speed: expected units per second > 0, got {max_speed!r}")
     for name, value, dtype, ndim in arrays:
         problem = _array_problem(name, value, dtype, ndim)
         if problem:
             raise EventError(problem)
-    if not lengths_agree:
-        raise EventError("speed limit: times, frames and the stream state differ in length: "
-                         + ", ".join(f"{name} {value.shape}" for name, value, _, _ in arrays))
-    if isinstance(max_speed, _BOOL) or not isinstance(max_speed, _REAL) or not max_speed > 0:
-        raise ModelError(f"max_speed: expected units per second > 0, got {max_speed!r}")
+    raise EventError("speed limit: times, frames and the stream state differ in length: "
+                     + ", ".join(f"{name} {value.shape}" for name, value, _, _ in arrays))
 
 
 def _array_problem(name, value, dtype, ndim) -> str | None:
