@@ -71,8 +71,14 @@ def _jaw_of(message: dict, stream: str) -> float | None:
 
 
 async def _say(client, stream: str) -> None:
+    """Say the word and wait for the server's ack: the server has it."""
     await client.send(json.dumps({"type": "utterance", "start": "now"}))
     await client.send(json.dumps({"type": "phonemes", "id": "w", "phonemes": WORD}))
+    while True:
+        message = json.loads(await asyncio.wait_for(client.recv(), 5))
+        if message["type"] == "ack" and message.get("id") == "w":
+            assert message["accepted"] == len(WORD), message
+            return
 
 
 @pytest.mark.slow  # three subprocesses
@@ -111,7 +117,7 @@ def test_haproxy_keeps_each_stream_on_one_replica_and_a_drained_replica_s_client
             # a client of replica a is saying a word when a is sent SIGTERM
             stream = next(s for s, seen in served.items() if seen == {"a"})
             client, hello = await _connect_until_welcomed(f"{url}?stream={stream}", time.monotonic() + 5)
-            await _say(client, stream)
+            await _say(client, stream)  # acked: the replica has the word when SIGTERM comes
             said_at = time.monotonic()
             replicas["a"][0].send_signal(signal.SIGTERM)
             before = []
