@@ -87,7 +87,7 @@ def run_soak(
     state: dict[str, Any] = {
         "loops": np.zeros(streams, np.int64),
         "opened": np.zeros(streams, bool),  # the current utterance opened the jaw
-        "shown": 0, "lost": 0, "ticks": 0,
+        "shown": 0, "lost": 0, "ticks": 0, "current": -1,
     }
 
     def on_tick(result) -> None:
@@ -98,23 +98,26 @@ def run_soak(
             state["start"] = t + 0.05
             for i, name in enumerate(names):
                 runner.handle_message(UtteranceMessage(name, state["start"]), now=runner.t0 + t, client=name)
-        if state["ticks"] % sample_every == 0:
+        elapsed = t - state["start"]
+        # The frames of a tick show elapsed - lookahead: utterance j is on screen from j * span
+        # to (j + 1) * span; it is counted once its last frame has been shown.
+        showing = elapsed - lookahead
+        current = int(showing // span) if showing >= 0 else -1
+        if current > state["current"]:
+            if state["current"] >= 0:
+                state["shown"] += int(state["opened"].sum())
+                state["lost"] += int((~state["opened"]).sum())
+            state["opened"][:] = False
+            state["current"] = current
+        if current >= 0 and state["ticks"] % sample_every == 0:
             jaw = np.fromiter((f.weights[jaw_column] for f in result.frames), float, count=streams)
             state["opened"] |= jaw > rest_jaw + _OPEN_JAW
-        elapsed = t - state["start"]
         due = np.flatnonzero(state["loops"] * span < elapsed + 1.0)  # queue each utterance a second ahead
         for i in due.tolist():
             offset = int(state["loops"][i]) * span
             batch = tuple(type(e)(e.phoneme, e.start + offset, e.end + offset) for e in events)
             runner.handle_message(PhonemesMessage(names[i], batch), now=runner.t0 + t, client=names[i])
             state["loops"][i] += 1
-        # An utterance is over once the mouth has shown its last phoneme (0.3 s to settle).
-        finished = int(max(0.0, elapsed - lookahead - 0.3) // span)
-        if finished > state.get("finished", 0):
-            state["shown"] += int(state["opened"].sum())
-            state["lost"] += int((~state["opened"]).sum())
-            state["opened"][:] = False
-            state["finished"] = finished
 
     peers = _Peers()
     config = _config([(name, [("vmc", peers.udp_port), "ws"]) for name in names], fps=fps, lookahead=lookahead)
