@@ -175,7 +175,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--start-iterations", type=int, metavar="N",
         help="with --start cohen-massaro: stop the Cohen-Massaro start's searches (the shared stage and each "
         "channel's) after N L-BFGS-B iterations instead of fitting it to convergence (up to 100 and 500, "
-        "minutes): the joint search refines it anyway. The default model starts from 30 (default: converge)",
+        "minutes): the joint search refines it anyway. The default model's start converges: stopped at 30 "
+        "it trained in 78 s instead of 3.5 minutes but failed an edge test (MODEL_CARD.md) (default: converge)",
     )
     parser.add_argument(
         "--start-tolerance", type=float, metavar="FRACTION",
@@ -372,17 +373,16 @@ def run(args: argparse.Namespace) -> int:
 def _with_speed_limit(model, max_speed: float, validation):
     """*model* with its output speed limit, and (with validation utterances) both validation
     scores in its metadata: the fit never sees the limit, so it is scored as synthesis gives it."""
-    import numpy as np
-
-    from ..train.evaluate import predict_offline
+    from ..train.evaluate import predict_offline, score_predictions
 
     limited = model.replace(max_speed=max_speed)
     record: dict = {"units_per_second": max_speed}
     if validation:
         channels = list(model.channels)
+        targets = [u.select(channels).values for u in validation]
         for key, which in (("validation_rmse", limited), ("validation_rmse_without", model.replace(max_speed=None))):
-            errors = [predict_offline(which, u, channels) - u.select(channels).values for u in validation]
-            record[key] = round(float(np.sqrt(np.mean(np.concatenate(errors) ** 2))), 7)
+            predictions = [predict_offline(which, u, channels) for u in validation]
+            record[key] = round(score_predictions(predictions, targets, channels)["rmse"], 7)
     metadata = dict(limited.metadata)
     metadata["training"] = {**metadata.get("training", {}), "max_speed": record}
     return limited.replace(metadata=metadata)

@@ -126,18 +126,10 @@ def limit_block(times, out, max_speed, last_time, last_frame) -> None:
     last_frame : np.ndarray [shape=(C,), float64], the previous frame
     """
     try:  # the lengths the kernel trusts; the rest is the signature's business (per frame: no more)
-        ok = (len(times) == len(out) and len(last_time) == 1 and len(last_frame) == out.shape[1]
-              and max_speed > 0)
+        ok = len(times) == len(out) and len(last_time) == 1 and len(last_frame) == out.shape[1]
     except (AttributeError, IndexError, TypeError):
         ok = False
-    if ok:
-        try:
-            _limit_block(times, out, max_speed, last_time, last_frame)
-            return
-        except TypeError:
-            pass
-    _check_limit((("times", times, np.float64, 1), ("out", out, np.float64, 2),
-                  ("last_time", last_time, np.float64, 1), ("last_frame", last_frame, np.float64, 1)), max_speed)
+    _run_limit(_limit_block, ok, times, out, max_speed, last_time, last_frame, state_ndim=1)
 
 
 def limit_streams(times, out, max_speed, last_time, last_frame) -> None:
@@ -153,24 +145,26 @@ def limit_streams(times, out, max_speed, last_time, last_frame) -> None:
     last_frame : np.ndarray [shape=(S, C), float64]
     """
     try:
-        ok = (len(times) == len(out) == len(last_time) == len(last_frame)
-              and last_frame.shape[1:] == out.shape[1:] and max_speed > 0)
+        ok = len(times) == len(out) == len(last_time) == len(last_frame) and last_frame.shape[1:] == out.shape[1:]
     except (AttributeError, IndexError, TypeError):
         ok = False
-    if ok:
+    _run_limit(_limit_streams, ok, times, out, max_speed, last_time, last_frame, state_ndim=2)
+
+
+def _run_limit(kernel, lengths_ok, times, out, max_speed, last_time, last_frame, *, state_ndim) -> None:
+    """Run a speed-limit kernel when the lengths agree and the signature takes the
+    arguments; else raise the error that explains why it was refused."""
+    if lengths_ok:
         try:
-            _limit_streams(times, out, max_speed, last_time, last_frame)
-            return
+            if max_speed > 0:
+                kernel(times, out, max_speed, last_time, last_frame)
+                return
         except TypeError:
             pass
-    _check_limit((("times", times, np.float64, 1), ("out", out, np.float64, 2),
-                  ("last_time", last_time, np.float64, 1), ("last_frame", last_frame, np.float64, 2)), max_speed)
-
-
-def _check_limit(arrays, max_speed) -> None:
-    """Raise the error that explains why a speed-limit kernel call was refused."""
     if isinstance(max_speed, _BOOL) or not isinstance(max_speed, _REAL) or not max_speed > 0:
         raise ModelError(f"max_speed: expected units per second > 0, got {max_speed!r}")
+    arrays = (("times", times, np.float64, 1), ("out", out, np.float64, 2),
+              ("last_time", last_time, np.float64, 1), ("last_frame", last_frame, np.float64, state_ndim))
     for name, value, dtype, ndim in arrays:
         problem = _array_problem(name, value, dtype, ndim)
         if problem:

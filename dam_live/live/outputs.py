@@ -62,6 +62,7 @@ from ..wire.vmc import DEFAULT_MAX_DATAGRAM, LOOPBACK_MAX_DATAGRAM, MARIONETTE_P
 from ..wire.vrchat import DEFAULT_PARAMETER_PREFIX, VRCHAT_RECEIVE_PORT, VRChatParameterEncoder
 from ..wire.vts import DEFAULT_PORT as VTS_PORT
 from ..wire.vts import custom_parameters, mouth_parameters
+from .config import is_loopback
 
 __all__ = [
     "Datagrams",
@@ -254,8 +255,7 @@ class VmcOutput(UdpOutput):
     ) -> None:
         super().__init__(host=host, port=port, rate=rate)
         if max_datagram is None:
-            loopback = host in ("localhost", "::1") or host.startswith("127.")
-            max_datagram = LOOPBACK_MAX_DATAGRAM if loopback else DEFAULT_MAX_DATAGRAM
+            max_datagram = LOOPBACK_MAX_DATAGRAM if is_loopback(host) else DEFAULT_MAX_DATAGRAM
         self.bundled, self.target, self.max_datagram = bundled, target, max_datagram
         self._encoders: dict[str, VmcBlendEncoder] = {}
 

@@ -325,9 +325,7 @@ class FrameServer:
         """
         server, self._server = self._server, None
         if server is not None:
-            for client in list(self._clients.values()):
-                if self._buffered(client) >= self.write_limit:
-                    self._abort(client)
+            self._abort_stalled()
             server.close()
             try:
                 await asyncio.wait_for(server.wait_closed(), self.close_timeout + 1.0)
@@ -460,6 +458,13 @@ class FrameServer:
         transport = getattr(client.ws, "transport", None)
         return transport.get_write_buffer_size() if transport is not None else 0
 
+    def _abort_stalled(self) -> None:
+        """Abort the clients whose buffers are full: they stopped reading, so a
+        closing handshake would wait behind their frames."""
+        for client in list(self._clients.values()):
+            if self._buffered(client) >= self.write_limit:
+                self._abort(client)
+
     @staticmethod
     def _abort(client: _Client) -> None:
         transport = getattr(client.ws, "transport", None)
@@ -534,11 +539,8 @@ class FrameServer:
     async def close_clients(self, code: int = CLOSE_SERVICE_RESTART, reason: str = "draining: reconnect") -> None:
         """Close every connection with *code* (default 1012, service restart:
         clients reconnect, through a load balancer to another replica)."""
-        clients = list(self._clients.values())
-        for client in clients:
-            if self._buffered(client) >= self.write_limit:
-                self._abort(client)  # it stopped reading: no closing handshake to wait for
-        closing = [asyncio.ensure_future(c.ws.close(code, reason)) for c in clients if not c.gone]
+        self._abort_stalled()
+        closing = [asyncio.ensure_future(c.ws.close(code, reason)) for c in self._clients.values() if not c.gone]
         if closing:
             await asyncio.wait(closing, timeout=self.close_timeout + 1.0)
 
