@@ -23,6 +23,8 @@ A model file is JSON, human-readable and versioned. Format version 1::
       "plateau": absent | P,                              # long phonemes hold their dominance's peak, s (optional)
       "silence_hold": absent | S,                         # silences play half their animeme next to speech, s (optional)
       "max_speed": absent | v,                            # no channel moves faster than v per second (optional)
+      "context_groups": absent | [["sil", ...], ...],     # G groups of classes, for context animemes (optional)
+      "context_coefficients": absent | [[[[...C], ...M+1], ...K], ...G],  # a[g][k][m][c] (optional)
       "output_form": "sum" | "normalised",
       "truncation": 3.0,                                  # K_trunc, in spans
       "duration_cap": 0.3,                                # seconds
@@ -114,6 +116,19 @@ cannot move that fast, and the limit keeps such a hand-over from showing
 as a pop. Offline synthesis and a stream asked for the same frame times
 give the same frames.
 
+With ``context_groups`` and ``context_coefficients`` (given together) the
+animemes depend on the phoneme before: the classes are split into G
+groups (each class in exactly one), and an instance of class k whose
+previous instance (in time, in the same utterance) is of a class in group
+g plays ``context_coefficients[g, k]`` instead of ``coefficients[k]``.
+The first instance of an utterance (of a stream, after an interrupt or a
+reset) counts as following the group of the leading silence class. Its
+dominance is still class k's: only the animeme changes. The left context
+is known to a stream when a phoneme arrives, so streaming still equals
+offline. ``coefficients`` stays the class's own animeme (what the context
+animemes were pulled toward in training, and what a tool that shows one
+pose per class uses).
+
 With ``hold_ends`` the animeme is evaluated at u clamped to [-1/2, 1/2]
 (``true``) or to [-h, h] (a number h): it holds its end values outside its
 phoneme, or just past it, instead of extrapolating the polynomial into the
@@ -204,7 +219,10 @@ class KernelArgs(NamedTuple):
     Plain NumPy and Python values, so loading a model imports no numba.
     """
 
-    coef: np.ndarray  # [shape=(K, M+1, C)]
+    # The kernels take an instance's animeme class a = k + K * g
+    # (DamModel.animeme_class): coef has a row per animeme class (G = 1
+    # without context animemes), the dominance arrays one per class, k = a % K.
+    coef: np.ndarray  # [shape=(G*K, M+1, C)]
     span_before: np.ndarray  # [shape=(K, C)], sigma for tau <= 0
     span_after: np.ndarray  # [shape=(K, C)], sigma for tau > 0
     weight: np.ndarray  # [shape=(K, C)], dominance weights
@@ -268,6 +286,12 @@ class DamModel:
         every class; needs the silence class
     max_speed : float or None, units per second: the fastest any channel may
         move between successive frames (None: no limit)
+    context_groups : tuple of tuple of str, or None
+        G groups of classes (each class in exactly one): the context of an
+        instance is the group of the class before it (None: no context)
+    context_coefficients : np.ndarray [shape=(G, K, M+1, C)] or None
+        The animeme of class k after a class of group g (given with
+        ``context_groups``)
     output_form : {"sum", "normalised"}
     truncation : float, spans beyond which an instance is ignored
     duration_cap : float, seconds, cap on the duration used for spans
@@ -303,6 +327,8 @@ class DamModel:
     plateau: float = 0.0
     silence_hold: float = 0.0
     max_speed: float | None = None
+    context_groups: Sequence[Sequence[str]] | None = None
+    context_coefficients: np.ndarray | None = None
     fallbacks: Mapping[str, str] = field(default_factory=dict)
     mean_durations: Mapping[str, float] = field(default_factory=dict)
     metadata: Mapping[str, Any] = field(default_factory=dict)
@@ -318,6 +344,30 @@ class DamModel:
     @property
     def n_classes(self) -> int:
         return len(self.classes)
+
+    @property
+    def n_context_groups(self) -> int:
+        """G: groups of the previous class the animemes depend on (1 without context)."""
+        return 1 if self.context_groups is None else len(self.context_groups)
+
+    def context_group_of(self) -> np.ndarray:
+        """int32 [shape=(K,)]: the context group of every class (zeros without context)."""
+        return self._context_table.copy()
+
+    def animeme_class(self, k: int, previous: int = -1) -> int:
+        """The animeme class of an instance of class *k* after one of class
+        *previous* (-1: the first of an utterance): ``k + K * group(previous)``,
+        what the kernels and Instances.cls take; *k* itself without context."""
+        if self.context_groups is None:
+            return int(k)
+        before = self.lead_class if previous < 0 else previous
+        return int(k) + self.n_classes * int(self._context_table[before])
+
+    def animeme_coefficients(self) -> np.ndarray:
+        """Every animeme [shape=(G*K, M+1, C)], indexed by animeme class (read-only)."""
+        if self.context_coefficients is None:
+            return self.coefficients
+        return self.context_coefficients.reshape(-1, self.order + 1, self.n_channels)
 
     @property
     def per_channel_sigma(self) -> bool:
@@ -445,7 +495,7 @@ class DamModel:
         else:
             cut, scale = np.zeros(self.n_classes), np.ones(self.n_classes)
         args = KernelArgs(
-            coef=np.array(self.coefficients, dtype=np.float64, order="C"),  # a writable copy
+            coef=np.array(self.animeme_coefficients(), dtype=np.float64, order="C"),  # a writable copy
             span_before=before,
             span_after=after,
             weight=self.weight_array(),
@@ -514,6 +564,14 @@ class DamModel:
             **({} if self.plateau == 0.0 else {"plateau": self.plateau}),
             **({} if self.silence_hold == 0.0 else {"silence_hold": self.silence_hold}),
             **({} if self.max_speed is None else {"max_speed": self.max_speed}),
+            **(
+                {}
+                if self.context_groups is None
+                else {
+                    "context_groups": [list(g) for g in self.context_groups],
+                    "context_coefficients": self.context_coefficients.tolist(),
+                }
+            ),
             "output_form": self.output_form,
             "truncation": self.truncation,
             "duration_cap": self.duration_cap,
@@ -740,6 +798,8 @@ def _validate(model: DamModel) -> None:
     put("fallbacks", fallbacks)
     object.__setattr__(model, "_class_table", table)
 
+    _validate_context(model, put, canon, order, C)
+
     if not isinstance(model.mean_durations, Mapping):
         raise ModelError("mean_durations: expected an object mapping phonemes to seconds")
     durations = {}
@@ -753,6 +813,52 @@ def _validate(model: DamModel) -> None:
     if not isinstance(model.metadata, Mapping):
         raise ModelError("metadata: expected an object")
     put("metadata", dict(model.metadata))
+
+
+def _validate_context(model: DamModel, put: Any, classes: tuple[str, ...], order: int, C: int) -> None:
+    """context_groups and context_coefficients: both or neither; a partition of the classes."""
+    K = len(classes)
+    groups, coefficients = model.context_groups, model.context_coefficients
+    if (groups is None) != (coefficients is None):
+        given = "context_groups" if coefficients is None else "context_coefficients"
+        raise ModelError(f"{given}: context_groups and context_coefficients go together (one is missing)")
+    if groups is None:
+        object.__setattr__(model, "_context_table", np.zeros(K, np.int32))
+        return
+    if isinstance(groups, str) or not isinstance(groups, Sequence) or not groups:
+        raise ModelError("context_groups: expected a non-empty list of lists of classes")
+    table = np.full(K, -1, np.int32)
+    clean: list[tuple[str, ...]] = []
+    for g, group in enumerate(groups):
+        if isinstance(group, str) or not isinstance(group, Sequence) or not group:
+            raise ModelError(f"context_groups[{g}]: expected a non-empty list of classes")
+        names = []
+        for name in group:
+            try:
+                k = name if name == LEAD_SILENCE else canonical(name)
+            except (PhonemeError, TypeError, AttributeError):
+                raise ModelError(f"context_groups[{g}]: {name!r} is not a phoneme") from None
+            if k not in classes:
+                raise ModelError(f"context_groups[{g}]: {name!r} is not a class of the model")
+            i = classes.index(k)
+            if table[i] >= 0:
+                raise ModelError(f"context_groups: class {k!r} is in two groups ({table[i]} and {g})")
+            table[i] = g
+            names.append(k)
+        clean.append(tuple(names))
+    missing = [classes[i] for i in np.flatnonzero(table < 0)]
+    if missing:
+        raise ModelError(f"context_groups: every class needs a group; {', '.join(missing)} has none")
+    G = len(clean)
+    context = _array("context_coefficients", coefficients, (G, K, order + 1, C))
+    if np.abs(context).max() > MAX_COEFFICIENT:
+        raise ModelError(
+            f"context_coefficients: |a| must be <= {MAX_COEFFICIENT:g}, got {np.abs(context).max()!r}"
+        )
+    table.setflags(write=False)
+    put("context_groups", tuple(clean))
+    put("context_coefficients", context)
+    object.__setattr__(model, "_context_table", table)
 
 
 def default_fallbacks(classes: Sequence[str]) -> dict[str, str]:

@@ -61,7 +61,8 @@ def evaluate_reference(
     np.ndarray [shape=(T, C)]
     """
     t = np.asarray(times, dtype=np.float64)[:, None, None]  # (T, 1, 1)
-    cls = instances.cls
+    animeme_class = instances.cls  # k + K * context group
+    cls = animeme_class % model.n_classes  # the class: its dominance
     mu = instances.mu[None, :, None]  # (1, N, 1)
     dt = t - mu  # (T, N, 1)
     tau = dt - model.offset_array()[cls][None]  # (T, N, C): the dominance's own centre
@@ -87,7 +88,11 @@ def evaluate_reference(
         x = np.clip((t - opens[None, :, None]) / limit, 0.0, 1.0)
         dominance = dominance * (x * x * (3.0 - 2.0 * x))
     u = np.clip(animeme_time(model, dt[..., 0], instances.dur, cls)[..., None], -model.clamp, model.clamp)
-    coefficients = model.coefficients[cls]  # (N, M+1, C)
+    if model.context_coefficients is None:
+        coefficients = model.coefficients[cls]  # (N, M+1, C)
+    else:  # the animeme of the class after the group of the class before
+        group = animeme_class // model.n_classes
+        coefficients = model.context_coefficients[group, cls]
     powers = u[..., None] ** np.arange(model.order + 1)  # (T, N, 1, M+1)
     animeme = np.einsum("tnxm,nmc->tnc", powers, coefficients)
     fade = fade_weight(t, instances.fade[None, :, None], fade_length)

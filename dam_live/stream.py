@@ -150,10 +150,11 @@ class StreamingEvaluator:
         self._mapper = PhonemeMapper(on_unknown=on_unknown)
         self._args = model.kernel_args()
         before, after = model.span_arrays()
-        # Per class: how far past its centre an instance reaches, in span durations,
-        # plus the latest dominance centre offset (seconds).
-        self._class_reach = model.truncation * np.maximum(before.max(axis=1), after.max(axis=1))
-        self._class_shift = np.maximum(model.offset_array().max(axis=1), 0.0)
+        # Per animeme class (k + K * context group): how far past its centre an
+        # instance reaches, in span durations, plus the latest dominance centre offset (seconds).
+        groups = model.n_context_groups
+        self._class_reach = np.tile(model.truncation * np.maximum(before.max(axis=1), after.max(axis=1)), groups)
+        self._class_shift = np.tile(np.maximum(model.offset_array().max(axis=1), 0.0), groups)
         # How far before a future event's onset it can influence frames.
         self._reach_back = model.anticipation()
         self._slots = _slots if _slots is not None else _Slots(capacity, model.n_channels)
@@ -176,6 +177,7 @@ class StreamingEvaluator:
         self._known_until = -math.inf
         self._fill_gap = False
         self._spoken = False  # a silence is leading until the utterance's first speech
+        self._previous = -1  # class of the utterance's latest instance (context animemes), -1: none
         self._horizon = -math.inf
         self._latest = -math.inf
         self._fade_until = math.inf
@@ -325,6 +327,7 @@ class StreamingEvaluator:
         self._last_end = t
         self._fill_gap = False
         self._spoken = False
+        self._previous = -1
         self._known_until = max(self._known_until, t)
         end = t + self.fade_length
         self._fade_until = end if math.isinf(self._fade_until) else max(self._fade_until, end)
@@ -445,10 +448,13 @@ class StreamingEvaluator:
             if self._open >= i:
                 self._open += 1
         if phoneme == SILENCE and not self._spoken:
-            s.cls[i] = self.model.lead_class  # a silence before any speech of this utterance
+            k = self.model.lead_class  # a silence before any speech of this utterance
         else:
-            s.cls[i] = self.model.class_of(phoneme)
+            k = self.model.class_of(phoneme)
             self._spoken = self._spoken or phoneme != SILENCE
+        # Events come in time order, so the previous instance is the one pushed before.
+        s.cls[i] = self.model.animeme_class(k, self._previous)
+        self._previous = k
         s.fade[i] = math.inf
         self._set(i, start, end)
         s.count[0] = n + 1

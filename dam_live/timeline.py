@@ -41,7 +41,8 @@ OVERLAP_TOLERANCE = 1e-3
 class Instances(NamedTuple):
     """Phoneme instances as a structure of arrays, all [shape=(N,)].
 
-    cls : int32, class index into model.classes
+    cls : int32, animeme class: index into model.classes plus K times the
+        context group (DamModel.animeme_class; the class itself without context)
     mu : float64, centre in seconds (lead applied)
     dur : float64, duration in seconds (for the normalised time u)
     dspan : float64, span duration in seconds (the capped duration; see DamModel.span_duration)
@@ -114,14 +115,19 @@ def instances_from_segments(model: DamModel, segments: Sequence[tuple[str, float
     """Instance arrays for resolved (phoneme, start, end) segments.
 
     Silences before the first speech segment take the model's leading
-    silence class (:attr:`DamModel.lead_class`)."""
+    silence class (:attr:`DamModel.lead_class`); ``cls`` is the animeme
+    class, which with context animemes depends on the segment before
+    (:meth:`DamModel.animeme_class`)."""
     n = len(segments)
     cls = np.empty(n, np.int32)
     start = np.empty(n)
     end = np.empty(n)
     leading = leading_silences(segments)
+    previous = -1
     for i, (phoneme, s, e) in enumerate(segments):
-        cls[i] = model.lead_class if leading[i] else model.class_of(phoneme)
+        k = model.lead_class if leading[i] else model.class_of(phoneme)
+        cls[i] = model.animeme_class(k, previous)
+        previous = k
         start[i], end[i] = s, e
     dur = end - start
     mu = 0.5 * (start + end) - model.lead

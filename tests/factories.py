@@ -37,6 +37,7 @@ def random_model(
     plateau: float = 0.0,
     silence_hold: float = 0.0,
     lead_silence: bool = False,
+    context: int = 0,
 ) -> DamModel:
     """A random valid model; *weighted* adds dominance weights of the spans' shape.
 
@@ -44,7 +45,8 @@ def random_model(
     (+-60 ms) of the spans' shape, *power* is a shape exponent (a number)
     or ``"class"`` (one drawn per class in [0.8, 3]), *taper* and
     *duration_exponent* and *anticipation_limit* are the model fields,
-    *hold_ends* True or a clamp.
+    *hold_ends* True or a clamp. *context* G > 0 splits the classes into G
+    random groups and draws context animemes for them.
     """
     classes = ["sil", *rng.choice(PHONEMES[1:], size=n_classes - 1, replace=False).tolist()]
     if lead_silence:  # the leading silence's class, after the phonemes'
@@ -94,6 +96,12 @@ def random_model(
         model = model.replace(plateau=plateau)
     if silence_hold:
         model = model.replace(silence_hold=silence_hold)
+    if context:
+        group = np.concatenate([np.arange(context), rng.integers(0, context, n_classes - context)])
+        rng.shuffle(group)  # every group has a class
+        groups = [[k for k, g in zip(model.classes, group) if g == i] for i in range(context)]
+        model = model.replace(context_groups=groups, context_coefficients=rng.normal(
+            0.0, 0.3, (context, n_classes, order + 1, n_channels)))
     return model
 
 

@@ -30,7 +30,8 @@ def test_phonemes_file_to_jsonl(tmp_path):
     out = tmp_path / "f.jsonl"
     assert main(["synth", "--phonemes", str(src), "--out", str(out)]) == 0
     frames = [json.loads(line) for line in out.read_text().splitlines()]
-    assert len(frames) == 19 and frames[12]["weights"]["JawOpen"] > 0.3
+    rest = frames[0]["weights"]["JawOpen"]  # before the vowel's window opens: the rest pose
+    assert len(frames) == 19 and frames[12]["weights"]["JawOpen"] > rest + 0.2  # the jaw opens on the vowel
 
 
 def test_bad_input_is_an_error_not_a_traceback(tmp_path, capsys):

@@ -103,3 +103,24 @@ def test_a_bad_out_path_fails_before_any_work(tmp_path, capsys):
     assert main(["train", str(tmp_path / "no-data"), "--out", str(tmp_path / "missing" / "m.json")]) != 0
     err = capsys.readouterr().err
     assert "--out" in err and "does not exist" in err and "no-data" not in err
+
+
+def test_context_pulls_need_context_and_positive_values(tmp_path, capsys):
+    out = str(tmp_path / "m.json")
+    assert main(["train", str(tmp_path), "--out", out, "--context-pulls", "3"]) != 0
+    assert "--context-pulls needs --context" in capsys.readouterr().err
+    assert main(["train", str(tmp_path), "--out", out, "--context", "--context-pulls", "-1"]) != 0
+    assert "positive" in capsys.readouterr().err
+
+
+@pytest.mark.data
+def test_train_with_context_and_validation_chooses_the_pull(grid_dir, tmp_path, capsys):
+    ids = GRID_IDS + ("bbas3a", "bbaszn", "bbaz4n", "bbaz5s")
+    out = tmp_path / "m.json"
+    assert main(["train", *_files(grid_dir, ids), "--out", str(out), "--order", "1", "--validation", "0.3",
+                 "--context", "--context-pulls", "1", "100", "--no-progress"]) == 0
+    model = load_model(out)
+    record = model.metadata["training"]["context"]
+    assert model.context_groups is not None and record["pull"] in (1.0, 100.0)
+    assert record["pull"] == min((1.0, 100.0), key=lambda p: record["validation_rmse"][str(p)])
+    assert "context animemes" in capsys.readouterr().err

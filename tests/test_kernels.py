@@ -40,6 +40,11 @@ CASES = [
     dict(output_form="normalised", power=1.0, taper=True, hold_ends=True, min_duration=0.06, silence_hold=0.3),
     dict(output_form="sum", per_channel=True, offsets=True, silence_hold=0.1, plateau=1.0, min_duration=0.06),
     dict(output_form="normalised", per_channel=True, weighted=True, taper=True, silence_hold=0.3, lead_silence=True),
+    # context animemes: the animeme depends on the class before
+    dict(output_form="normalised", per_channel=True, offsets=True, taper=True, silence_hold=0.3, lead_silence=True,
+         context=3),
+    dict(output_form="sum", asymmetric=True, context=1),
+    dict(output_form="normalised", power=1.0, taper=True, hold_ends=True, context=5),
 ]
 
 

@@ -140,6 +140,18 @@ def _bad(tmp_path, mutate):
         (lambda d: d["coefficients"][0][0].__setitem__(0, 1e308), "coefficients"),  # loaded, then output inf
         (lambda d: d.update(rest_pose=[1e308] * len(d["rest_pose"])), "rest_pose"),
         (lambda d: d["coefficients"][0][0].__setitem__(0, None), "coefficients"),
+        # context animemes: both fields, a partition of the classes, the right shape
+        (lambda d: d.update(context_groups=[d["classes"]]), "context_groups"),
+        (lambda d: d.update(context_groups=[d["classes"][:1], d["classes"][2:]],
+                            context_coefficients=[d["coefficients"]] * 2), "context_groups"),  # a class in none
+        (lambda d: d.update(context_groups=[d["classes"], d["classes"][:1]],
+                            context_coefficients=[d["coefficients"]] * 2), "context_groups"),  # in two
+        (lambda d: d.update(context_groups=[[*d["classes"], _unused(d)]], context_coefficients=[d["coefficients"]]),
+         "context_groups"),  # not a class
+        (lambda d: d.update(context_groups=[d["classes"]], context_coefficients=[d["coefficients"]] * 2),
+         "context_coefficients"),  # one group, two tables
+        (lambda d: d.update(context_groups=[d["classes"]], context_coefficients=[[[[1e308]]]]),
+         "context_coefficients"),
     ],
 )
 def test_bad_file_names_field(tmp_path, mutate, field):
@@ -193,6 +205,32 @@ def test_loading_a_model_and_its_kernel_args_imports_no_numba():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "False"
+
+
+def test_context_animemes_round_trip_stay_absent_when_unused_and_index_by_the_class_before(tmp_path, rng):
+    model = random_model(rng, n_classes=8, n_channels=3, lead_silence=True, context=3)
+    path = tmp_path / "context.json"
+    model.save(path)
+    loaded = load_model(path)
+    assert loaded.to_json() == model.to_json()
+    assert np.array_equal(loaded.context_coefficients, model.context_coefficients)
+    assert "context_groups" not in random_model(rng).to_dict()  # older readers can load plain files
+    K, G = model.n_classes, model.n_context_groups
+    group = model.context_group_of()
+    assert G == 3 and set(group.tolist()) == {0, 1, 2}
+    for members, g in zip(model.context_groups, range(G)):
+        assert all(group[model.classes.index(k)] == g for k in members)
+    k, before = model.class_of("sil"), model.classes.index(model.classes[3])
+    assert model.animeme_class(k, before) == k + K * group[before]
+    assert model.animeme_class(k) == k + K * group[model.lead_class]  # the first of an utterance
+    table = model.animeme_coefficients()
+    assert table.shape == (G * K, model.order + 1, 3)
+    np.testing.assert_array_equal(table[k + K * 2], model.context_coefficients[2, k])
+    args = model.kernel_args()  # an animeme per animeme class, a dominance per class (a % K)
+    assert args.coef.shape[0] == G * K and args.span_before.shape[0] == args.power.shape[0] == K
+    plain = random_model(rng)
+    assert plain.n_context_groups == 1 and plain.animeme_class(2, 5) == 2
+    assert plain.animeme_coefficients() is plain.coefficients
 
 
 def test_the_leading_silence_class_and_the_silence_holds(rng):

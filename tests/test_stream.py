@@ -33,7 +33,8 @@ def test_streamed_frames_equal_offline_behind_watermark(seed, form, onset_only, 
                              taper=bool(rng.integers(2)), duration_exponent=float(rng.choice([0.0, 0.5, 1.0])),
                              anticipation_limit=float(rng.choice([0.05, 0.1, 0.3])) if rng.integers(2) else None,
                              min_duration=float(rng.choice([0.0, 0.05])), plateau=float(rng.choice([0.0, 1.0])),
-                             silence_hold=float(rng.choice([0.0, 0.5])), lead_silence=bool(rng.integers(2)))
+                             silence_hold=float(rng.choice([0.0, 0.5])), lead_silence=bool(rng.integers(2)),
+                             context=int(rng.choice([0, 3])))
     events = random_events(rng, int(rng.integers(1, 40)), onset_only=onset_only)
     times = frame_times(events[-1].start + 1.0, fps)
     stream = StreamingEvaluator(model)
@@ -294,6 +295,32 @@ def test_a_silence_is_leading_until_speech_and_again_after_an_interrupt(rng):
     stream.reset()
     stream.push(E("sil", 0.0, 0.3))
     assert stream._slots.cls[0] == lead
+
+
+def test_context_animemes_follow_the_class_before_and_start_afresh_after_an_interrupt_or_reset(rng):
+    model = random_model(rng, output_form="normalised", lead_silence=True, context=4)
+    K, group = model.n_classes, model.context_group_of()
+    aa, m, lead = model.class_of("AA"), model.class_of("M"), model.lead_class
+    stream = StreamingEvaluator(model)
+    stream.push_many([E("sil", 0.0, 0.4), E("AA", 0.4, 0.6), E("M", 0.6, 0.8)])
+    assert stream._slots.cls[:3].tolist() == [lead + K * group[lead], aa + K * group[lead], m + K * group[aa]]
+    stream.interrupt(0.8)
+    stream.frame(1.5)  # the fade is over: the faded instances are gone
+    stream.push(E("M", 1.5, 1.7))  # a new utterance: it follows nothing, as offline
+    assert stream._slots.cls[stream._slots.count[0] - 1] == m + K * group[lead]
+    stream.reset()
+    stream.push(E("AA", 0.0, 0.2))
+    assert stream._slots.cls[0] == aa + K * group[lead]
+    # Streamed and many-streams frames equal the offline ones
+    events = random_events(rng, 30)
+    times = frame_times(events[-1].end + 0.5, 60.0)
+    offline = synthesize(model, events, times)
+    stream.reset()
+    stream.push_many(events)
+    np.testing.assert_allclose(stream.frames(times), offline, atol=1e-9)
+    bank = StreamBank(model, 2)
+    bank[1].push_many(events)
+    np.testing.assert_allclose(np.array([bank.tick(float(t))[1].copy() for t in times]), offline, atol=1e-9)
 
 
 def test_a_speed_limited_model_streams_its_offline_frames_and_a_reset_starts_the_limit_afresh(rng):

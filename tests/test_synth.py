@@ -30,6 +30,28 @@ def test_synthesize_matches_reference(rng):
     )
 
 
+def test_context_animemes_replace_the_class_animeme_only_after_their_group(rng):
+    base = random_model(rng, n_classes=6, output_form="normalised", taper=True, truncation=3.0)
+    groups = [["sil"], list(base.classes[1:])]
+    same = base.replace(context_groups=groups, context_coefficients=np.stack([base.coefficients] * 2))
+    events = [E("sil", 0.0, 0.5), E(base.classes[1], 0.5, 0.7), E(base.classes[2], 0.7, 0.9), E("sil", 0.9, 2.0)]
+    times = frame_times(2.0, 100)
+    plain = synthesize(base, events, times)
+    np.testing.assert_allclose(synthesize(same, events, times), plain, atol=1e-12)  # every group the class's own
+    # Change class 2's animeme after speech (group 1): only its instance, which follows class 1, moves.
+    changed = same.context_coefficients.copy()
+    changed[1, base.class_of(base.classes[2])] += 0.5
+    moved = synthesize(same.replace(context_coefficients=changed), events, times) - plain
+    span = base.truncation * float(np.max(base.sigma)) * base.duration_cap
+    far = (times < 0.8 - span - 1e-9) | (times > 0.8 + span + 1e-9)  # outside that instance's reach
+    assert np.abs(moved[~far]).max() > 0.01 and np.abs(moved[far]).max() == 0.0
+    # The same class after silence (group 0) keeps the class's own animeme.
+    changed = same.context_coefficients.copy()
+    changed[0, base.class_of(base.classes[2])] += 0.5
+    np.testing.assert_allclose(synthesize(same.replace(context_coefficients=changed), events, times), plain,
+                               atol=1e-12)
+
+
 def test_synthesize_rejects_unsorted_times(rng):
     model = random_model(rng)
     with pytest.raises(EventError):

@@ -56,3 +56,15 @@ def test_silences_before_the_first_speech_take_the_leading_silence_class():
     assert instances.cls.tolist() == [lead, lead, lead, model.class_of(speech), silence, model.class_of(speech)]
     plain = random_model(np.random.default_rng(3))  # no sil_lead class: every silence is sil
     assert set(instances_from_events(plain, events).cls.tolist()) == {plain.class_of("sil"), plain.class_of(speech)}
+
+
+def test_with_context_animemes_an_instance_plays_the_animeme_of_the_class_before():
+    rng = np.random.default_rng(5)
+    model = random_model(rng, n_classes=10, lead_silence=True, context=4)
+    events = [E("sil", 0.0, 0.3), E("AA", 0.3, 0.4), E("M", 0.5, 0.6), E("sil", 0.6, 0.9)]
+    instances = instances_from_events(model, events)  # the gap 0.4-0.5 becomes a silence
+    K, group = model.n_classes, model.context_group_of()
+    classes = [model.lead_class, model.class_of("AA"), model.class_of("sil"), model.class_of("M"),
+               model.class_of("sil")]
+    previous = [model.lead_class, *classes[:-1]]  # the first follows the leading silence's group
+    assert instances.cls.tolist() == [k + K * group[p] for k, p in zip(classes, previous)]

@@ -43,7 +43,10 @@ def measure_training_speed(
         When the default model was started from a fitted Cohen-Massaro, its
         recipe here fits that start first (timed as ``start_seconds``) and
         runs the search for as many iterations as the model's validation
-        chose (``max_iterations``); ``recipe_seconds`` is start plus fit.
+        chose (``max_iterations``); with context animemes (``dam-live train
+        --context``) it fits them after, with the pull the model's validation
+        chose (``context_seconds``); ``recipe_seconds`` is start plus fit
+        plus context.
     cohen_massaro : bool, default True
         Also fit Cohen-Massaro (:func:`dam_live.train.baselines.fit_cohen_massaro`,
         as ``dam-live eval`` does) on the same utterances, channels and
@@ -99,6 +102,13 @@ def measure_training_speed(
         start, start_seconds = _cohen_massaro_start(utterances, channels, chosen, quick, start_limits)
     result = fit_dam(utterances, channels=channels, start=start, **chosen)
     info = result.info
+    context = training.get("context") if isinstance(training.get("context"), dict) else None
+    context_seconds = 0.0
+    if context:  # the recipe's context animemes, with the pull its validation chose
+        from ..train.context import fit_context
+
+        fitted = fit_context(result.model, utterances, groups=context["groups"], pulls=(float(context["pull"]),))
+        context_seconds = fitted.seconds
     figures = {
         "data": str(path),
         "utterances": info["n_utterances"],
@@ -112,7 +122,9 @@ def measure_training_speed(
     }
     if from_cm:
         figures["start_seconds"] = round(start_seconds, 3)
-        figures["recipe_seconds"] = round(start_seconds + result.seconds, 3)
+        figures["recipe_seconds"] = round(start_seconds + result.seconds + context_seconds, 3)
+    if context:
+        figures["context_seconds"] = round(context_seconds, 3)
     if cohen_massaro:
         figures.update(_time_cohen_massaro(utterances, result.model, quick))
     figures.update({

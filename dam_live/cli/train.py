@@ -151,6 +151,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "validation RMSE is reported with and without it (default: no limit)",
     )
     parser.add_argument(
+        "--context", action="store_true",
+        help="context-dependent animemes: after the fit, refit the animemes (the dominances held) once per "
+        "class and group of the phoneme before it (20 groups: dam_live.train.context), each pulled toward the "
+        "class's own animeme (pairs seen fewer than 20 times, and phonemes after a silence, keep the class's "
+        "own); with --validation the pull is chosen on the validation utterances. A stream "
+        "knows the phoneme before, so streaming still equals offline (default: one animeme per class)",
+    )
+    parser.add_argument(
+        "--context-pulls", type=float, nargs="+", metavar="PULL",
+        help="with --context, the strengths of the pull toward the class's own animeme to try (default: 0.3 1 "
+        "3 10; the best on validation wins, without --validation the middle one)",
+    )
+    parser.add_argument(
         "--lead-silence", action="store_true",
         help="a silence before an utterance's first speech gets its own class (sil_lead): the breath before "
         "speech, not the lips settling after it (with --silence-hold it plays next to the speech that follows)",
@@ -249,6 +262,11 @@ def run(args: argparse.Namespace) -> int:
     from ._paths import check_output_path
 
     check_output_path(args.out, "--out")  # before the data loads and the fit runs (minutes)
+    if args.context_pulls is not None:
+        if not args.context:
+            raise ConfigError("--context-pulls needs --context")
+        if not all(math.isfinite(p) and p > 0 for p in args.context_pulls):
+            raise ConfigError(f"--context-pulls must be positive numbers, got {args.context_pulls}")
     start_search_limits(iterations=args.start_iterations, tolerance=args.start_tolerance)  # checked before the fit
     if args.max_speed is not None and not (math.isfinite(args.max_speed) and args.max_speed > 0):
         raise ConfigError(f"--max-speed must be a positive number of units per second, got {args.max_speed!r}")
@@ -338,6 +356,12 @@ def run(args: argparse.Namespace) -> int:
         **extra,
     )
     model = result.model
+    if args.context:
+        from ..train.context import DEFAULT_PULLS, fit_context
+
+        print("dam-live train: fitting the context animemes", file=sys.stderr)
+        context = fit_context(model, utterances, pulls=args.context_pulls or DEFAULT_PULLS, validation=validation)
+        model = context.model
     if args.max_speed is not None:
         model = _with_speed_limit(model, args.max_speed, validation)
     model.save(args.out)
@@ -362,6 +386,13 @@ def run(args: argparse.Namespace) -> int:
         record = info["validation"]
         print(f"dam-live train: validation RMSE {min(record['rmse']):.5f} on {record['n_utterances']} held-out "
               f"utterances, lowest at iteration {record['best_iteration']}", file=err)
+    if args.context:
+        scores = context.validation_rmse
+        line = f"dam-live train: context animemes ({model.n_context_groups} groups), pull {context.pull:g}, "
+        line += f"{context.seconds:.1f} s; train RMSE {context.train_rmse:.5f}"
+        if scores:
+            line += f"; validation RMSE {scores[str(context.pull)]:.5f} (without context: {scores['none']:.5f})"
+        print(line, file=err)
     limit = model.metadata.get("training", {}).get("max_speed")
     if isinstance(limit, dict) and "validation_rmse" in limit:
         print(f"dam-live train: with the speed limit of {model.max_speed:g}/s, validation RMSE "

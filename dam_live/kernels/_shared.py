@@ -109,6 +109,10 @@ def _accumulate(t, k, mu, dur, dspan, g, normalised, coef, span_before, span_aft
     form's denominator by g and numerator by g**2, so a faded stream goes
     to rest as ``rest + g * mix`` and leaves nothing when g reaches 0; the
     animeme is at u (:func:`_animeme_time`) clamped to [-clamp, clamp].
+
+    *k* is the animeme class (``DamModel.animeme_class``): ``coef`` has a
+    row per animeme class (G * K with context animemes), the dominance
+    arrays one per class (K), so the dominance is class ``k % K``'s.
     """
     win = _window_weight(t, mu, dur, lead, window)
     if win == 0.0:
@@ -116,6 +120,8 @@ def _accumulate(t, k, mu, dur, dspan, g, normalised, coef, span_before, span_aft
     dt = t - mu
     n_coef = coef.shape[1]
     n_channels = coef.shape[2]
+    a = k  # the animeme's row
+    k = k % power.shape[0]  # the dominance's class
     p = power[k]
     if shared_span:
         # One span (per side) and offset for every channel: test the truncation before any work.
@@ -127,10 +133,10 @@ def _accumulate(t, k, mu, dur, dspan, g, normalised, coef, span_before, span_aft
     u = min(max(u, -clamp), clamp)
     # Horner, vectorised over channels: acc = A_k(u).
     for c in range(n_channels):
-        acc[c] = coef[k, n_coef - 1, c]
+        acc[c] = coef[a, n_coef - 1, c]
     for m in range(n_coef - 2, -1, -1):
         for c in range(n_channels):
-            acc[c] = acc[c] * u + coef[k, m, c]
+            acc[c] = acc[c] * u + coef[a, m, c]
     gn = g * g if normalised else g
     if shared_span:
         e = (_dominance(tau, span, p) - cut[k]) * scale[k] * win

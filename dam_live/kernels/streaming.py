@@ -48,7 +48,7 @@ def evaluate_block(args, times, cls, mu, dur, dspan, fade, fade_length, out) -> 
     args : dam_live.model.KernelArgs
         The model, as :meth:`DamModel.kernel_args` gives it.
     times : np.ndarray [shape=(T,), float64, seconds, sorted]
-    cls : np.ndarray [shape=(N,), int32], class of each instance
+    cls : np.ndarray [shape=(N,), int32], animeme class of each instance (DamModel.animeme_class)
     mu, dur, dspan, fade : np.ndarray [shape=(N,), float64, seconds]
         Centre, duration, capped duration and fade start of each instance
         (sorted by centre; fade +inf: never).

@@ -288,6 +288,14 @@ def evaluate(
     if refit:
         say(f"fitting DAM on {len(train)} training utterances ({len(channels)} channels)")
         dam = fit_dam(train, channels=list(channels), progress=progress, **settings).model
+        if model.context_groups is not None:  # the model's context animemes, with the pull it used
+            from .context import DEFAULT_PULLS, fit_context
+
+            record = model.metadata.get("training", {}).get("context", {})
+            pull = record.get("pull") if isinstance(record, Mapping) else None
+            dam = fit_context(dam, train, groups=model.context_groups,
+                              pulls=(float(pull),) if pull else DEFAULT_PULLS).model
+        dam = dam.replace(max_speed=model.max_speed)
         source = "re-fitted on the training utterances with the given model's settings"
     else:
         if recorded is not None and recorded & test_ids:
