@@ -24,7 +24,8 @@ A model file is JSON, human-readable and versioned. Format version 1::
       "silence_hold": absent | S,                         # silences play half their animeme next to speech, s (optional)
       "max_speed": absent | v,                            # no channel moves faster than v per second (optional)
       "context_groups": absent | [["sil", ...], ...],     # G groups of classes, for context animemes (optional)
-      "context_coefficients": absent | [[[[...C], ...M+1], ...K], ...G],  # a[g][k][m][c] (optional)
+      "context_coefficients": absent | {"g": {"AA": [[...C], ...M+1], ...}, ...},  # the animemes of
+                                                          # (group g, class) pairs that are not the class's own (optional)
       "output_form": "sum" | "normalised",
       "truncation": 3.0,                                  # K_trunc, in spans
       "duration_cap": 0.3,                                # seconds
@@ -569,7 +570,7 @@ class DamModel:
                 if self.context_groups is None
                 else {
                     "context_groups": [list(g) for g in self.context_groups],
-                    "context_coefficients": self.context_coefficients.tolist(),
+                    "context_coefficients": self._sparse_context(),
                 }
             ),
             "output_form": self.output_form,
@@ -582,6 +583,17 @@ class DamModel:
             "mean_durations": dict(self.mean_durations),
             "metadata": dict(self.metadata),
         }
+
+    def _sparse_context(self) -> dict[str, dict[str, list]]:
+        """The file form of ``context_coefficients``: group -> class -> animeme, only
+        where the animeme is not the class's own (most pairs are, in a small corpus)."""
+        sparse: dict[str, dict[str, list]] = {}
+        for g in range(self.n_context_groups):
+            for k, name in enumerate(self.classes):
+                animeme = self.context_coefficients[g, k]
+                if not np.array_equal(animeme, self.coefficients[k]):
+                    sparse.setdefault(str(g), {})[name] = animeme.tolist()
+        return sparse
 
     def to_json(self) -> str:
         # json writes floats with repr(), so loading gives back the same bits.
@@ -850,6 +862,18 @@ def _validate_context(model: DamModel, put: Any, classes: tuple[str, ...], order
     if missing:
         raise ModelError(f"context_groups: every class needs a group; {', '.join(missing)} has none")
     G = len(clean)
+    if isinstance(coefficients, Mapping):  # the file form: only the pairs that are not the class's own
+        dense = np.tile(np.asarray(model.coefficients, np.float64)[None], (G, 1, 1, 1))
+        for group, animemes in coefficients.items():
+            if not (isinstance(group, str) and group.isdigit() and int(group) < G) or not isinstance(animemes, Mapping):
+                raise ModelError(f"context_coefficients: {group!r} is not a group index below {G} with classes")
+            for name, animeme in animemes.items():
+                if name not in classes:
+                    raise ModelError(f"context_coefficients[{group}]: {name!r} is not a class of the model")
+                dense[int(group), classes.index(name)] = _array(
+                    f"context_coefficients[{group}][{name}]", animeme, (order + 1, C)
+                )
+        coefficients = dense
     context = _array("context_coefficients", coefficients, (G, K, order + 1, C))
     if np.abs(context).max() > MAX_COEFFICIENT:
         raise ModelError(

@@ -152,6 +152,12 @@ def _bad(tmp_path, mutate):
          "context_coefficients"),  # one group, two tables
         (lambda d: d.update(context_groups=[d["classes"]], context_coefficients=[[[[1e308]]]]),
          "context_coefficients"),
+        # ... and its file form: group -> class -> animeme, for the pairs that are not the class's own
+        (lambda d: d.update(context_groups=[d["classes"]], context_coefficients={"1": {}}), "context_coefficients"),
+        (lambda d: d.update(context_groups=[d["classes"]], context_coefficients={"0": {_unused(d): [[0.0]]}}),
+         "context_coefficients"),
+        (lambda d: d.update(context_groups=[d["classes"]], context_coefficients={"0": {d["classes"][1]: [[0.0]]}}),
+         "context_coefficients"),
     ],
 )
 def test_bad_file_names_field(tmp_path, mutate, field):
@@ -215,6 +221,14 @@ def test_context_animemes_round_trip_stay_absent_when_unused_and_index_by_the_cl
     assert loaded.to_json() == model.to_json()
     assert np.array_equal(loaded.context_coefficients, model.context_coefficients)
     assert "context_groups" not in random_model(rng).to_dict()  # older readers can load plain files
+    # The file holds only the pairs whose animeme is not the class's own.
+    own = model.context_coefficients.copy()
+    own[1] = model.coefficients
+    own[2, :3] = model.coefficients[:3]
+    sparse = model.replace(context_coefficients=own)
+    stored = sparse.to_dict()["context_coefficients"]
+    assert set(stored) == {"0", "2"} and set(stored["2"]) == set(model.classes[3:])
+    assert np.array_equal(load_model_from(tmp_path, sparse).context_coefficients, own)
     K, G = model.n_classes, model.n_context_groups
     group = model.context_group_of()
     assert G == 3 and set(group.tolist()) == {0, 1, 2}
@@ -231,6 +245,12 @@ def test_context_animemes_round_trip_stay_absent_when_unused_and_index_by_the_cl
     plain = random_model(rng)
     assert plain.n_context_groups == 1 and plain.animeme_class(2, 5) == 2
     assert plain.animeme_coefficients() is plain.coefficients
+
+
+def load_model_from(tmp_path, model):
+    path = tmp_path / "saved.json"
+    model.save(path)
+    return load_model(path)
 
 
 def test_the_leading_silence_class_and_the_silence_holds(rng):
