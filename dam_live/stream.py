@@ -150,11 +150,10 @@ class StreamingEvaluator:
         self._mapper = PhonemeMapper(on_unknown=on_unknown)
         self._args = model.kernel_args()
         before, after = model.span_arrays()
-        # Per animeme class (k + K * context group): how far past its centre an
-        # instance reaches, in span durations, plus the latest dominance centre offset (seconds).
-        groups = model.n_context_groups
-        self._class_reach = np.tile(model.truncation * np.maximum(before.max(axis=1), after.max(axis=1)), groups)
-        self._class_shift = np.tile(np.maximum(model.offset_array().max(axis=1), 0.0), groups)
+        # Per class: how far past its centre an instance reaches, in span durations,
+        # plus the latest dominance centre offset (seconds).
+        self._class_reach = model.truncation * np.maximum(before.max(axis=1), after.max(axis=1))
+        self._class_shift = np.maximum(model.offset_array().max(axis=1), 0.0)
         # How far before a future event's onset it can influence frames.
         self._reach_back = model.anticipation()
         self._slots = _slots if _slots is not None else _Slots(capacity, model.n_channels)
@@ -417,7 +416,7 @@ class StreamingEvaluator:
         s.dur[i] = duration
         s.mu[i] = 0.5 * (start + end) - model.lead
         s.dspan[i] = model.span_duration(duration)
-        k = s.cls[i]
+        k = s.cls[i] % model.n_classes  # the animeme class's class: its dominance
         s.until[i] = s.mu[i] + self._class_shift[k] + self._class_reach[k] * s.dspan[i]
 
     def _close_open(self, end: float) -> None:

@@ -404,16 +404,13 @@ def run(args: argparse.Namespace) -> int:
 def _with_speed_limit(model, max_speed: float, validation):
     """*model* with its output speed limit, and (with validation utterances) both validation
     scores in its metadata: the fit never sees the limit, so it is scored as synthesis gives it."""
-    from ..train.evaluate import predict_offline, score_predictions
+    from ..train.evaluate import offline_rmse
 
     limited = model.replace(max_speed=max_speed)
     record: dict = {"units_per_second": max_speed}
     if validation:
-        channels = list(model.channels)
-        targets = [u.select(channels).values for u in validation]
         for key, which in (("validation_rmse", limited), ("validation_rmse_without", model.replace(max_speed=None))):
-            predictions = [predict_offline(which, u, channels) for u in validation]
-            record[key] = round(score_predictions(predictions, targets, channels)["rmse"], 7)
+            record[key] = offline_rmse(which, validation)
     metadata = dict(limited.metadata)
     metadata["training"] = {**metadata.get("training", {}), "max_speed": record}
     return limited.replace(metadata=metadata)

@@ -34,7 +34,7 @@ from ..io.capture import Utterance
 from ..kernels.training import train_dam_gram
 from ..model import LEAD_SILENCE, DamModel
 from ..phonemes import SILENCE, canonical
-from .evaluate import predict_offline, score_predictions
+from .evaluate import offline_rmse
 from .fit import _class_poses, _pose_prior_rows, class_table, fit_settings, pack_utterances, round_significant
 
 __all__ = ["DEFAULT_CONTEXT_GROUPS", "DEFAULT_PULLS", "ContextFit", "context_groups_for", "fit_context"]
@@ -191,16 +191,9 @@ def fit_context(
     candidates = system.solve(pulls)
     scores: dict[Any, float] = {}
     if validation:
-        channels = list(model.channels)
-        targets = [u.select(channels).values for u in validation]
-
-        def score(which: DamModel) -> float:
-            predictions = [predict_offline(which, u, channels) for u in validation]
-            return round(score_predictions(predictions, targets, channels)["rmse"], 7)
-
-        scores["none"] = score(model)
+        scores["none"] = offline_rmse(model, validation)
         for p, candidate in candidates.items():
-            scores[p] = score(candidate)
+            scores[p] = offline_rmse(candidate, validation)
         best = min(scores[p] for p in pulls)
         # Among the pulls that tie for the best score, the one whose face settles
         # nearest the rest pose after speech (the edges no frame of the data shows).
@@ -252,10 +245,9 @@ class _ContextSystem:
         lead = model.classes.index(LEAD_SILENCE) if LEAD_SILENCE in model.classes else None
         cls, frame_cls = packed.classes_of(table, lead)
         # The group of the class before each instance (the first of an utterance: the leading silence's).
-        group_of = np.empty(K, np.int64)
-        for g, members in enumerate(layout):
-            for k in members:
-                group_of[model.classes.index(k)] = g
+        group_of = model.replace(
+            context_groups=layout, context_coefficients=np.tile(model.coefficients[None], (G, 1, 1, 1))
+        ).context_group_of()
         previous = np.empty_like(cls)
         previous[1:] = cls[:-1]
         previous[packed.instance_offsets[:-1]] = model.lead_class

@@ -48,6 +48,7 @@ __all__ = [
     "predict_offline",
     "predict_streaming",
     "score_predictions",
+    "offline_rmse",
     "fit_baselines",
     "evaluate",
     "format_report",
@@ -146,6 +147,15 @@ def score_predictions(
         per_channel[name] = {"rmse": float(np.sqrt(np.mean((p - t) ** 2))), "corr": _pearson(p, t)}
     result["per_channel"] = per_channel
     return result
+
+
+def offline_rmse(model: DamModel, utterances: Sequence[Utterance]) -> float:
+    """RMSE per frame and channel of *model*'s offline synthesis on *utterances*
+    (on the model's channels; :func:`score_predictions`), rounded to 7 digits."""
+    channels = list(model.channels)
+    predictions = [predict_offline(model, u, channels) for u in utterances]
+    targets = [u.select(channels).values for u in utterances]
+    return round(score_predictions(predictions, targets, channels)["rmse"], 7)
 
 
 def fit_baselines(
