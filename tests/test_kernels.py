@@ -45,6 +45,11 @@ CASES = [
          context=3),
     dict(output_form="sum", asymmetric=True, context=1),
     dict(output_form="normalised", power=1.0, taper=True, hold_ends=True, context=5),
+    # exponential spans per channel: the vectorised path (with a plateau), and
+    # past its reach of 16 spans, libm's exp
+    dict(output_form="normalised", per_channel=True, asymmetric=True, offsets=True, power=1.0, taper=True,
+         plateau=1.0, duration_exponent=0.0, truncation=8.0, anticipation_limit=0.1),
+    dict(output_form="sum", per_channel=True, offsets=True, power=1.0, truncation=20.0),
 ]
 
 
@@ -97,6 +102,15 @@ def test_many_streams_kernel_equals_reference(rng, case):
         model.kernel_args(), times, counts, cls, arrays["mu"], arrays["dur"], arrays["dspan"], arrays["fade"], 0.1, out
     )
     np.testing.assert_allclose(out, expected, atol=1e-9)
+
+
+def test_vectorised_exp_matches_libm():
+    """The arithmetic exp of the vectorised path, over its whole range."""
+    from dam_live.kernels._shared import _FAST_REACH, _exp_neg
+
+    r = np.linspace(0.0, _FAST_REACH, 20001)
+    got = np.array([_exp_neg(x) for x in r])
+    np.testing.assert_allclose(got, np.exp(-r), rtol=2e-14, atol=0)
 
 
 def test_no_instances_gives_rest_pose(rng):

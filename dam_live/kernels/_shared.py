@@ -85,6 +85,39 @@ def _animeme_time(dt, dur, min_duration, hold):
     return dt / unit, 1.0 / unit
 
 
+#: The vectorised path of :func:`_accumulate` serves truncations up to this
+#: many spans (:func:`_exp_neg`'s range); longer ones call libm's exp.
+_FAST_REACH = 16.0
+
+
+@njit(cache=True, inline="always")
+def _exp_neg(r):
+    """exp(-r) for 0 <= r <= 16 by arithmetic alone, so a loop of it vectorises
+    (libm's exp is a call, and numba has no vector maths library here):
+    exp(-r / 64) by its Taylor series to degree 12 (truncation error below
+    1e-17 on [-1/4, 0]), then squared six times; within 2e-14 relative of exp."""
+    x = r * (-1.0 / 64.0)
+    y = 1.0 / 479001600.0
+    y = y * x + 1.0 / 39916800.0
+    y = y * x + 1.0 / 3628800.0
+    y = y * x + 1.0 / 362880.0
+    y = y * x + 1.0 / 40320.0
+    y = y * x + 1.0 / 5040.0
+    y = y * x + 1.0 / 720.0
+    y = y * x + 1.0 / 120.0
+    y = y * x + 1.0 / 24.0
+    y = y * x + 1.0 / 6.0
+    y = y * x + 0.5
+    y = y * x + 1.0
+    y = y * x + 1.0
+    y = y * y
+    y = y * y
+    y = y * y
+    y = y * y
+    y = y * y
+    return y * y
+
+
 @njit(cache=True, inline="always")
 def _dominance(dt, span, power):
     """Unweighted dominance at dt from the centre, ``exp(-(|dt| / span)**p / p)``:
@@ -131,17 +164,41 @@ def _accumulate(t, k, mu, dur, dspan, g, normalised, coef, span_before, span_aft
             return
     u = _animeme_time(dt, dur, min_duration, hold[k])[0]
     u = min(max(u, -clamp), clamp)
-    # Horner, vectorised over channels: acc = A_k(u).
-    for c in range(n_channels):
-        acc[c] = coef[a, n_coef - 1, c]
-    for m in range(n_coef - 2, -1, -1):
+    # Horner, vectorised over channels: acc = A_k(u); cubics (the shipped
+    # order) in one pass.
+    if n_coef == 4:
         for c in range(n_channels):
-            acc[c] = acc[c] * u + coef[a, m, c]
+            acc[c] = ((coef[a, 3, c] * u + coef[a, 2, c]) * u + coef[a, 1, c]) * u + coef[a, 0, c]
+    else:
+        for c in range(n_channels):
+            acc[c] = coef[a, n_coef - 1, c]
+        for m in range(n_coef - 2, -1, -1):
+            for c in range(n_channels):
+                acc[c] = acc[c] * u + coef[a, m, c]
     gn = g * g if normalised else g
     if shared_span:
         e = (_dominance(tau, span, p) - cut[k]) * scale[k] * win
         for c in range(n_channels):
             d = weight[k, c] * e
+            numerator[c] += gn * d * acc[c]
+            denominator[c] += g * d
+    elif p == 1.0 and truncation <= _FAST_REACH:
+        # The shipped family (exponential, spans per channel), written without
+        # branches or calls so the compiler vectorises it over channels: the
+        # plateau as a clamp, each side's span picked, the truncation as a mask.
+        half = 0.0
+        if plateau != 0.0 and dur > duration_cap:
+            half = 0.5 * min(dur - duration_cap, plateau)
+        cut_k, scale_k = cut[k], scale[k] * win
+        for c in range(n_channels):
+            x = dt - offset[k, c]
+            tau = x - min(max(x, -half), half)
+            # Both loads first: a load under a condition does not vectorise.
+            before, after, w = span_before[k, c], span_after[k, c], weight[k, c]
+            span = (before if tau <= 0.0 else after) * dspan
+            size = abs(tau)
+            d = w * ((_exp_neg(min(size / span, _FAST_REACH)) - cut_k) * scale_k)
+            d = d if size <= truncation * span else 0.0
             numerator[c] += gn * d * acc[c]
             denominator[c] += g * d
     else:

@@ -33,7 +33,7 @@ _STREAMS_SIGNATURE = (
 )
 
 
-@njit(_BLOCK_SIGNATURE, cache=True)
+@njit(_BLOCK_SIGNATURE, cache=True, error_model="numpy")
 def _evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_before, span_after, weight,
                     offset, power, cut, scale, truncation, epsilon, reach, normalised, shared_span, clamp, lead,
                     window, min_duration, duration_cap, plateau, hold, rest, out):
@@ -64,7 +64,7 @@ def _evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_be
         _finish(rest, numerator, denominator, epsilon, normalised, out[i])
 
 
-@njit(_STREAMS_SIGNATURE, cache=True)
+@njit(_STREAMS_SIGNATURE, cache=True, error_model="numpy")
 def _evaluate_streams(times, counts, cls, mu, dur, dspan, fade, fade_length, coef, span_before,
                       span_after, weight, offset, power, cut, scale, truncation, epsilon, reach, normalised,
                       shared_span, clamp, lead, window, min_duration, duration_cap, plateau, hold, rest, out):
