@@ -109,6 +109,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         f"WebSocket clients (code 1012: reconnect) (default: {DEFAULT_DRAIN_TIMEOUT:g})",
     )
     replica.add_argument(
+        "--workers", type=int, default=1, metavar="N",
+        help="spread the streams over N processes (cores): stream i of --config goes to worker i %% N, and each "
+        "WebSocket connection is handed to the worker of the stream its URL names (ws://HOST:PORT/?stream=NAME; "
+        "no name: the first stream's). Limits apply per worker; not with --stdin or --osc-in (default: 1)",
+    )
+    replica.add_argument(
         "--instance", metavar="NAME",
         help="this replica's name, sent in every WebSocket welcome as \"server\" (default: the host name)",
     )
@@ -131,7 +137,12 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
 def run(args: argparse.Namespace) -> int:
     import asyncio  # here: every dam-live command imports this module
 
-    return asyncio.run(_serve(args, config_from_args(args)))
+    if not (math.isfinite(args.drain_timeout) and args.drain_timeout >= 0):
+        raise ConfigError(f"--drain-timeout must be >= 0 seconds, got {args.drain_timeout!r}")
+    config = config_from_args(args)
+    if args.workers != 1:
+        return asyncio.run(_serve_workers(args, config))
+    return asyncio.run(_serve(args, config))
 
 
 async def _serve(args: argparse.Namespace, config: ServeConfig) -> int:
@@ -141,8 +152,6 @@ async def _serve(args: argparse.Namespace, config: ServeConfig) -> int:
     from ..live.inputs import OscInSource
     from ..live.server import build_server
 
-    if not (math.isfinite(args.drain_timeout) and args.drain_timeout >= 0):
-        raise ConfigError(f"--drain-timeout must be >= 0 seconds, got {args.drain_timeout!r}")
     server = build_server(config, clock=MonotonicClock(), stdin=args.stdin)
     if server.ws is not None:
         server.ws.instance = args.instance if args.instance else socket.gethostname()
@@ -180,15 +189,48 @@ async def _serve(args: argparse.Namespace, config: ServeConfig) -> int:
         await server.run(duration=args.duration)
     finally:
         await server.close()
-        stats = runner.stats()
-        summary = {
-            "ticks": stats["clock"]["ticks"],
-            "skipped": stats["clock"]["skipped"],
-            "messages": stats["counters"].get("messages", 0),
-            "events": stats["counters"].get("events", 0),
-            "rejected": stats["counters"].get("rejected", 0),
-            "errors": stats["errors"],
-        }
         how = "drained" if server.draining else "stopped"
-        print(f"dam-live serve: {how} {json.dumps(summary)}", file=sys.stderr, flush=True)
+        print(f"dam-live serve: {how} {json.dumps(server.summary())}", file=sys.stderr, flush=True)
     return 0
+
+
+async def _serve_workers(args: argparse.Namespace, config: ServeConfig) -> int:
+    import asyncio
+
+    from ..live.workers import WorkerPool
+
+    if args.stdin:
+        raise ConfigError("--workers cannot split stdin over processes: drop --stdin, or --workers")
+    pool = WorkerPool(
+        config, workers=args.workers, instance=args.instance or socket.gethostname(),
+        drain_timeout=args.drain_timeout, duration=args.duration,
+    )  # fmt: skip
+    loop = asyncio.get_running_loop()
+    for sig, handler in {signal.SIGINT: pool.stop, signal.SIGTERM: pool.drain}.items():
+        try:
+            loop.add_signal_handler(sig, handler)
+        except (NotImplementedError, RuntimeError):  # not on this platform / thread
+            pass
+    try:
+        await pool.start()
+    except OSError as error:
+        await pool.close()
+        raise ConfigError(f"cannot open a socket: {error.strerror or error}") from None
+    except BaseException:
+        await pool.close()
+        raise
+    shares = "; ".join(
+        f"w{i}: {', '.join(s.name for s in plan.streams)}" for i, plan in enumerate(pool.plans)
+    )
+    print(
+        f"dam-live serve: listening on ws {pool.url} | {len(pool.plans)} workers ({shares}) | "
+        f"{config.fps or 60:g} fps, lookahead {0.1 if config.lookahead is None else config.lookahead:g} s",
+        file=sys.stderr, flush=True,
+    )
+    try:
+        code = await pool.run()
+    finally:
+        await pool.close()
+        how = "drained" if pool.draining and not pool.stopping else "stopped"
+        print(f"dam-live serve: {how} {json.dumps(pool.stats())}", file=sys.stderr, flush=True)
+    return code

@@ -437,6 +437,19 @@ class LiveServer:
         for client in self._vts.values():
             await client.close()
 
+    def summary(self) -> dict:
+        """The one-line account ``serve`` prints when it ends: ticks, skipped
+        ticks, messages, events, rejected messages and errors."""
+        stats = self.runner.stats()
+        return {
+            "ticks": stats["clock"]["ticks"],
+            "skipped": stats["clock"]["skipped"],
+            "messages": stats["counters"].get("messages", 0),
+            "events": stats["counters"].get("events", 0),
+            "rejected": stats["counters"].get("rejected", 0),
+            "errors": stats["errors"],
+        }
+
     async def __aenter__(self) -> "LiveServer":
         await self.start()
         return self

@@ -316,6 +316,30 @@ class FrameServer:
         )
         logger.info("WebSocket frame server on ws://%s:%d/", self.host, self.port)
 
+    async def adopt(self, sock: Any) -> None:
+        """Serve a connection that another process accepted and passed here
+        (``serve --workers``: the parent routes each connection to the worker
+        that owns its stream), exactly as if it had come to this server's
+        port: the same handshake, token, limits and streams. Closes *sock* if
+        the server cannot take it.
+
+        Raises
+        ------
+        ConfigError
+            The event loop is not CPython's asyncio (its servers keep the
+            protocol factory this needs).
+        """
+        factory = getattr(getattr(self._server, "server", None), "_protocol_factory", None)
+        if factory is None:
+            sock.close()
+            raise ConfigError("serve --workers needs CPython's asyncio event loop (not uvloop or another)")
+        try:
+            sock.setblocking(False)
+            await self._loop.connect_accepted_socket(factory, sock)
+        except OSError:  # the client went away while the connection was passed
+            self.errors += 1
+            sock.close()
+
     async def stop(self) -> None:
         """Close all connections and the listening socket.
 
