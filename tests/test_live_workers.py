@@ -200,3 +200,22 @@ def test_a_worker_that_dies_stops_the_replica_with_status_1():
             await pool.close()
 
     assert asyncio.run(scenario()) == 1
+
+
+@pytest.mark.slow  # three processes
+@pytest.mark.timeout(120)
+def test_a_worker_that_cannot_start_ends_the_command_with_its_error(tmp_path):
+    bad = tmp_path / "broken.json"
+    bad.write_text("{not json")
+    path = tmp_path / "streams.json"
+    path.write_text(json.dumps({"streams": [{"name": "a"}, {"name": "b", "model": str(bad)}]}))
+    proc = start_dam_live("serve", "--config", str(path), "--ws", "127.0.0.1:0", "--workers", "2")
+    try:
+        status = proc.wait(timeout=90)
+        err = proc.stderr.read().decode("utf-8", "replace")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert status != 0
+    assert "[w1]: error:" in err and "broken.json" in err  # the worker's own message, naming the file
+    assert "worker 1 did not start" in err and "Traceback" not in err

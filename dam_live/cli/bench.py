@@ -25,7 +25,10 @@ time, beside the volume lip flap's) and --attack (a good client's largest
 frame gap and lost words while other clients flood, nest and squat,
 beside the same client with no attack) and --soak SECONDS (a long run at
 --soak-streams speaking streams with VMC and WebSocket output: frames per
-second per minute, lost utterances, memory growth).
+second per minute, lost utterances, memory growth) and --workers N (the
+largest count of speaking streams that dam-live serve --workers N keeps up
+with, VMC and WebSocket output, beside one process measured in the same
+run, and their ratio).
 """
 
 
@@ -57,6 +60,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="speaking streams of the soak (default: 1000)")
     parser.add_argument("--soak-interval", type=float, default=60.0, metavar="SECONDS",
                         help="seconds per reported interval of the soak (default: 60)")
+    parser.add_argument(
+        "--workers", type=int, metavar="N",
+        help="also measure the streams dam-live serve --workers N sustains beside one process (N >= 2)",
+    )
     parser.add_argument("--data", metavar="DIR", help="training data folder for --train")
     parser.set_defaults(handler=run)
 
@@ -93,6 +100,11 @@ def run(args: argparse.Namespace) -> int:
 
         results["soak"] = run_soak(args.soak, streams=args.soak_streams, interval=args.soak_interval,
                                    progress=progress)
+    if args.workers is not None:
+        progress(f"serve --workers {args.workers} beside one process")
+        from ..bench.workers import run_workers_benchmark
+
+        results["workers"] = run_workers_benchmark(workers=args.workers, quick=args.quick, progress=progress)
     if args.json:
         print(json.dumps(results, indent=1))
     else:

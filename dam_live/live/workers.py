@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
-from ..errors import ConfigError
+from ..errors import ConfigError, DamLiveError
 from .config import ServeConfig
 
 __all__ = ["WorkerJob", "WorkerPool", "route", "split_streams", "worker_main"]
@@ -382,7 +382,7 @@ def worker_main() -> None:
     logging.basicConfig(level=logging.WARNING, format=f"dam-live serve [w{job.index}] %(levelname)s %(message)s")
     try:
         code = asyncio.run(_worker(job, control))
-    except ConfigError as error:
+    except DamLiveError as error:  # a model file that does not load, a port that does not open, ...
         print(f"dam-live serve [w{job.index}]: error: {error}", file=sys.stderr, flush=True)
         code = 2
     sys.exit(code)
