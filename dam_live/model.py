@@ -431,7 +431,10 @@ class DamModel:
     def span_duration(self, duration: np.ndarray | float) -> np.ndarray | float:
         """The duration an instance's spans are multiples of (seconds):
         ``cap * (min(max(d, d_min), cap) / cap) ** duration_exponent``."""
-        capped = np.minimum(np.maximum(duration, self.min_duration), self.duration_cap)
+        if isinstance(duration, float):  # one instance (a push): plain floats, 20 times faster than NumPy's
+            capped = min(max(duration, self.min_duration), self.duration_cap)
+        else:
+            capped = np.minimum(np.maximum(duration, self.min_duration), self.duration_cap)
         if self.duration_exponent == 1.0:
             return capped
         return self.duration_cap * (capped / self.duration_cap) ** self.duration_exponent

@@ -439,7 +439,8 @@ class StreamingEvaluator:
                     f"asked for; raise capacity or ask for frames",
                 )
         mu = 0.5 * (start + end) - self.model.lead
-        i = int(np.searchsorted(s.mu[:n], mu, side="right"))  # keep centres sorted
+        # Keep centres sorted; events come in time order, so mostly at the end.
+        i = n if n == 0 or mu >= s.mu[n - 1] else int(np.searchsorted(s.mu[:n], mu, side="right"))
         if i < n:
             for name in _INSTANCE_FIELDS:
                 array = getattr(s, name)
