@@ -417,7 +417,10 @@ class StreamingEvaluator:
         s.mu[i] = 0.5 * (start + end) - model.lead
         s.dspan[i] = model.span_duration(duration)
         k = s.cls[i] % model.n_classes  # the animeme class's class: its dominance
-        s.until[i] = s.mu[i] + self._class_shift[k] + self._class_reach[k] * s.dspan[i]
+        # A long phoneme's plateau holds the peak for its middle stretch: the
+        # dominance's tail starts that much later (as in the kernels' _plateau_tau).
+        held = 0.5 * min(duration - model.duration_cap, model.plateau) if duration > model.duration_cap else 0.0
+        s.until[i] = s.mu[i] + self._class_shift[k] + self._class_reach[k] * s.dspan[i] + held
 
     def _close_open(self, end: float) -> None:
         i = self._open

@@ -84,6 +84,25 @@ def test_memory_stays_bounded_over_a_long_stream(rng):
     assert stream.stats["dropped_overflow"] == 0
 
 
+def test_pruning_keeps_a_long_phoneme_while_its_plateau_still_reaches_the_frames():
+    """A plateau holds a long phoneme's peak over its middle, so its tail ends
+    that much later: a window that prunes often must not drop it before then
+    (it did, by up to half the plateau: frames 1e-3 off the offline output)."""
+    model = random_model(np.random.default_rng(3), output_form="normalised", per_channel=True, offsets=True,
+                         taper=True, plateau=3.0, duration_exponent=0.0)
+    events = [E("AA", 0.0, 2.5), E("sil", 2.5, 2.6)]
+    events += [E("M" if i % 2 else "IY", 2.6 + 0.25 * i, 2.85 + 0.25 * i) for i in range(40)]
+    stream = StreamingEvaluator(model, capacity=24)  # prunes at 12 instances
+    times = np.arange(0.0, events[-1].end + 3.0, 0.01)
+    got, pushed = [], 0
+    for t in times:
+        while pushed < len(events) and events[pushed].start <= t + model.anticipation() + 0.01:
+            stream.push(events[pushed])
+            pushed += 1
+        got.append(stream.frame(t))
+    np.testing.assert_allclose(np.array(got), synthesize(model, events, times), atol=1e-9)
+
+
 def test_watermark_rises_with_events(rng):
     model = random_model(rng)
     stream = StreamingEvaluator(model)
