@@ -20,6 +20,9 @@ def test_a_short_soak_reports_fps_per_interval_lost_utterances_and_memory():
     # the test text takes about 8 s: each stream finished its first utterance, and it was shown
     assert result["utterances"] >= 20 and 0 <= result["lost_utterances"] <= result["utterances"]
     assert result["ws_messages_received"] > 100 and result["vmc_datagrams_received"] > 100
+    # every tick's time from due to sent, per interval and over the run
+    assert result["due_to_wire_ms"]["n"] > 12 * 30 and 0 < result["due_to_wire_ms"]["p50"] < 1e3
+    assert all(e["due_to_wire_p50_ms"] <= e["due_to_wire_p99_ms"] for e in intervals)
     assert result["rss_growth_mb"] == pytest.approx(intervals[-1]["rss_mb"] - intervals[0]["rss_mb"], abs=0.01)
 
 

@@ -20,6 +20,10 @@ lost utterances
 RSS growth
     Resident memory at the end minus after the first interval (the
     warm-up: numba, buffers, the first utterances), and that per hour.
+due to wire
+    Milliseconds from each tick being due to its payloads handed to the
+    transports: the VMC datagrams sent, the WebSocket messages queued to
+    their writers (p50, p99, per interval and over the run).
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ import numpy as np
 
 from ..errors import BenchmarkError
 from ..wire.messages import PhonemesMessage, UtteranceMessage
-from .live import _TEXT, _config, _Peers, _read_cpu, _ServerThread, _thread_cpu_clock
+from .live import _TEXT, _config, _Peers, _percentiles, _read_cpu, _ServerThread, _thread_cpu_clock
 
 __all__ = ["run_soak"]
 
@@ -128,6 +132,16 @@ def run_soak(
             cpu_clock = _thread_cpu_clock(server.thread)
             counts: dict[str, Any] = {}
 
+            wire_all: list[float] = []
+
+            def wire_since() -> np.ndarray:
+                # popleft is atomic: the server's thread appends meanwhile
+                taken, queue = [], server.server.wire_seconds
+                while queue:
+                    taken.append(queue.popleft())
+                wire_all.extend(taken)
+                return np.asarray(taken) * 1e3
+
             def sample() -> dict[str, Any]:
                 clock = server.runner.clock.stats()
                 counters = server.runner.counters
@@ -138,6 +152,8 @@ def run_soak(
 
             def begin() -> None:
                 counts["last"] = sample()
+                wire_since()
+                wire_all.clear()
 
             def measure() -> tuple[int, int]:
                 return peers.measure(server.port, seconds, begin)
@@ -166,6 +182,10 @@ def run_soak(
                     "events_late": now["events_late"] - last["events_late"],
                     "rss_mb": round(_rss_bytes() / 2**20, 2),
                 }
+                wire = wire_since()
+                if wire.size:
+                    entry["due_to_wire_p50_ms"] = round(float(np.percentile(wire, 50)), 3)
+                    entry["due_to_wire_p99_ms"] = round(float(np.percentile(wire, 99)), 3)
                 intervals.append(entry)
                 counts["last"] = now
                 if progress is not None:
@@ -194,4 +214,6 @@ def run_soak(
         "rss_growth_mb_per_hour": round(growth / hours, 2) if hours > 0 else math.nan,
         "ws_messages_received": outcome["received"],
         "vmc_datagrams_received": outcome["datagrams"],
+        # from a tick being due to its datagrams sent (and WebSocket messages queued)
+        "due_to_wire_ms": _percentiles(wire_all) if wire_all else {},
     }

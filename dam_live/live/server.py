@@ -171,6 +171,9 @@ class LiveServer:
         #: processes on the machine cannot inflate).
         self.tick_seconds: deque = deque(maxlen=4096)
         self.tick_cpu_seconds: deque = deque(maxlen=4096)
+        #: Seconds from each of the latest ticks being due to its payloads
+        #: handed to the transports (UDP datagrams sent; WebSocket messages queued).
+        self.wire_seconds: deque = deque(maxlen=4096)
 
     # -- inbound ------------------------------------------------------------------
     def handle(self, data: str | bytes | Message, client: Any = "local", stream: str | None = None) -> list[str]:
@@ -395,6 +398,7 @@ class LiveServer:
                 cpu_started = time.thread_time()
                 result = self.tick(now)
                 if result is not None:
+                    self.wire_seconds.append(result.tick.late + (time.perf_counter() - started))
                     ticked, self._next_tick = self._next_tick, loop.create_future()
                     ticked.set_result(None)  # the inbound messages that waited for this tick go on
                     if self.on_tick is not None:
