@@ -33,7 +33,6 @@ import asyncio
 import json
 import multiprocessing
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -42,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import BenchmarkError
+from .live import _interrupt
 
 __all__ = ["ATTACKS", "measure_attacks"]
 
@@ -193,11 +193,7 @@ def measure_attacks(*, quick: bool = False, progress=None) -> dict[str, Any]:
         return results
     finally:
         # SIGINT stops at once; SIGTERM would drain, waiting for the attackers' far-ahead events.
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        _interrupt(proc, 10)
 
 
 def _wait_for_url(proc: subprocess.Popen, timeout: float = 60.0) -> str:

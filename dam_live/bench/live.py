@@ -64,6 +64,7 @@ import asyncio
 import json
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -516,6 +517,17 @@ def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: flo
         "on_schedule": bool(tick_times) and work_p95 < period_ms and late_fraction <= _LATE_FRACTION
         and clock["skipped"] <= _SKIP_FRACTION * total,
     }
+
+
+def _interrupt(proc: subprocess.Popen, timeout: float) -> None:
+    """Stop a ``dam-live serve`` child with SIGINT (at once: SIGTERM would
+    drain), killing it if it has not ended within *timeout* seconds."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def _thread_cpu_clock(thread: threading.Thread) -> int | None:

@@ -31,16 +31,15 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 from ..errors import BenchmarkError
-from .live import _TEXT, _UdpCounter
+from .live import _TEXT, _interrupt, _UdpCounter
 
 __all__ = ["run_workers_benchmark"]
 
@@ -127,12 +126,7 @@ def _trial(workers: int, n_streams: int, *, seconds: float, fps: float, lookahea
                 feeder.kill()
                 feeder.wait()
         finally:
-            server.send_signal(signal.SIGINT)
-            try:
-                server.wait(30)
-            except subprocess.TimeoutExpired:
-                server.kill()
-                server.wait()
+            _interrupt(server, 30)
     wall = after[1] - before[1]
     cpu = [(b - a) / wall for a, b in zip(before[0], after[0])]
     delivered = (after[2] - before[2]) / (n_streams * fps * wall)
