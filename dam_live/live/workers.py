@@ -184,7 +184,8 @@ class WorkerPool:
 
     @property
     def url(self) -> str:
-        return f"ws://{self.address[0]}:{self.port}/"
+        host = self.address[0]
+        return f"ws://{f'[{host}]' if ':' in host else host}:{self.port}/"
 
     # -- life cycle -----------------------------------------------------------------
     async def start(self) -> None:
@@ -199,7 +200,8 @@ class WorkerPool:
         """
         self._loop = asyncio.get_running_loop()
         host, port = self.address
-        self._listen = socket.create_server((host, port), backlog=1024)
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self._listen = socket.create_server((host, port), family=family, backlog=1024)
         self._listen.setblocking(False)
         root = str(Path(__file__).resolve().parents[2])  # the folder holding dam_live
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
