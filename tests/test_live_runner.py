@@ -204,6 +204,15 @@ def test_new_utterance_over_a_pending_one_interrupts_it(model):
     assert runner.handle_text(batch(), now=0.5) == []  # relative to 1.0: accepted
 
 
+def test_a_stream_of_another_worker_process_is_named_with_where_to_connect(model):
+    runner = LiveRunner([StreamSpec("main", model, outputs=[CollectingOutput()])], t0=0.0)
+    runner.elsewhere = {"bob": "w1"}
+    reply = json.loads(runner.handle_text(batch(stream="bob"), now=0.0)[0])
+    assert reply["code"] == "unknown_stream" and "?stream=bob" in reply["message"] and "w1" in reply["message"]
+    plain = json.loads(runner.handle_text(batch(stream="nobody"), now=0.0)[0])
+    assert plain["code"] == "unknown_stream" and "this server has main" in plain["message"]
+
+
 def test_stream_errors_are_answered_not_raised(model):
     runner = LiveRunner([StreamSpec("main", model, outputs=[CollectingOutput()])], t0=0.0, max_ahead=60.0)
     codes = lambda text: json.loads(runner.handle_text(text, now=0.0)[0])["code"]

@@ -119,9 +119,13 @@ def test_each_stream_speaks_from_its_worker_and_sigterm_drains_them_all(tmp_path
                     jaws[name] = seen
             async with connect(url) as client:  # no stream named: the first stream's worker
                 servers[None] = (await _welcome(client))["server"]
-            return servers, jaws
+                # b is another worker's: the answer says where to connect
+                await client.send(json.dumps({"type": "phonemes", "stream": "b", "phonemes": WORD}))
+                while (reply := json.loads(await asyncio.wait_for(client.recv(), 5)))["type"] != "error":
+                    pass
+            return servers, jaws, reply
 
-        servers, jaws = asyncio.run(scenario())
+        servers, jaws, elsewhere = asyncio.run(scenario())
         proc.send_signal(signal.SIGTERM)
         status = proc.wait(timeout=30)
         err = proc.stderr.read().decode("utf-8", "replace")
@@ -131,6 +135,7 @@ def test_each_stream_speaks_from_its_worker_and_sigterm_drains_them_all(tmp_path
         for receiver in receivers.values():
             receiver.close()
     assert servers == {"a": "box/w0", "b": "box/w1", "c": "box/w0", None: "box/w0"}
+    assert elsewhere["code"] == "unknown_stream" and "?stream=b" in elsewhere["message"]
     for name, receiver in receivers.items():
         assert max(jaws[name]) > rest + 0.15, name  # the word was shown on the WebSocket ...
         assert max(receiver.values["JawOpen"]) > rest + 0.15, name  # ... and over the stream's VMC

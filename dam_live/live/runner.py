@@ -413,6 +413,9 @@ class LiveRunner:
         for stream in self.streams:
             stream.evaluator = self.banks[stream.bank_index][stream.row]
         self.by_name = {s.name: s for s in self.streams}
+        #: Streams another process of the same server has (``serve --workers``):
+        #: name -> that process, for an error that says where to connect.
+        self.elsewhere: dict[str, str] = {}
         self._build_targets()
         self._frames = [StreamFrame(s.name, 0.0, 0, np.zeros(0)) for s in self.streams]
         self._blocks: list[np.ndarray | None] = [None] * len(self.banks)
@@ -719,6 +722,11 @@ class LiveRunner:
         if name is None:
             return self.streams[0]
         stream = self.by_name.get(name)
+        if stream is None and name in self.elsewhere:
+            raise protocol_error(
+                "unknown_stream", f"stream {name!r} is served by another process of this server "
+                f"({self.elsewhere[name]}): connect with ?stream={name} to drive it"
+            )
         if stream is None:
             raise protocol_error(
                 "unknown_stream", f"unknown stream {name!r}; this server has {', '.join(self.by_name)}"

@@ -69,6 +69,8 @@ class WorkerJob:
     instance: str
     drain_timeout: float
     duration: float | None = None
+    #: The other workers' streams: name -> worker ("w1"), for unknown_stream's message.
+    elsewhere: dict[str, str] = dataclasses.field(default_factory=dict)
 
 
 def split_streams(config: ServeConfig, workers: int) -> list[ServeConfig]:
@@ -207,7 +209,8 @@ class WorkerPool:
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
         for index, plan in enumerate(self.plans):
             ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-            job = WorkerJob(index, plan, f"{self.instance}/w{index}", self.drain_timeout, self.duration)
+            elsewhere = {name: f"w{w}" for name, w in self.owners.items() if w != index}
+            job = WorkerJob(index, plan, f"{self.instance}/w{index}", self.drain_timeout, self.duration, elsewhere)
             process = await asyncio.create_subprocess_exec(
                 sys.executable, "-c", "from dam_live.live.workers import worker_main; worker_main()",
                 str(theirs.fileno()), stdin=asyncio.subprocess.PIPE, pass_fds=(theirs.fileno(),), env=env,
@@ -398,6 +401,7 @@ async def _worker(job: WorkerJob, control: socket.socket) -> int:
 
     server = build_server(job.config, clock=MonotonicClock())
     server.ws.instance = job.instance
+    server.runner.elsewhere = dict(job.elsewhere)
     loop = asyncio.get_running_loop()
     loop.add_signal_handler(signal.SIGINT, server.stop)
     loop.add_signal_handler(signal.SIGTERM, lambda: server.drain(job.drain_timeout))
