@@ -629,3 +629,37 @@ def test_the_nesting_check_finds_runs_of_opened_brackets_and_passes_a_big_batch(
     assert _nested_too_deeply("[ {\n" * 16 + "[" * 16) and _nested_too_deeply("{" * 40)
     assert not _nested_too_deeply("[ " * 31 + "1")
     assert _nested_too_deeply('["' + "[" * 40 + '"]')  # inside a string too, as the old check: no message has that
+
+
+def test_a_connection_accepted_elsewhere_is_served_as_if_it_came_to_the_port():
+    # serve --workers: the parent accepts, the worker adopts the socket.
+    async def scenario():
+        frames = server(token="sesame", streams=["main", "b"])
+        await frames.start()
+        door = socket.create_server(("127.0.0.1", 0))
+        door.setblocking(False)
+        loop = asyncio.get_running_loop()
+        try:
+            url = f"ws://127.0.0.1:{door.getsockname()[1]}/?stream=b&token=sesame"
+            client_task = asyncio.ensure_future(connect(url))
+            accepted, _ = await loop.sock_accept(door)
+            await frames.adopt(accepted)
+            async with await client_task as ws:
+                hello = await welcome(ws)
+                frames.publish(json_text='{"type":"frame","stream":"b"}')
+                frame = await recv_json(ws)
+                stream = frames.client_stream(hello["client"])
+            # a wrong token is refused there too
+            refused = asyncio.ensure_future(connect(url.replace("sesame", "wrong")))
+            accepted, _ = await loop.sock_accept(door)
+            await frames.adopt(accepted)
+            with pytest.raises(InvalidStatus) as error:
+                await refused
+            return frame, stream, error.value.response.status_code
+        finally:
+            door.close()
+            await frames.stop()
+
+    frame, stream, refused = asyncio.run(scenario())
+    assert frame["stream"] == "b" and stream == "b"
+    assert refused == 401

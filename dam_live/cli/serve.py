@@ -197,6 +197,8 @@ async def _serve(args: argparse.Namespace, config: ServeConfig) -> int:
 async def _serve_workers(args: argparse.Namespace, config: ServeConfig) -> int:
     import asyncio
 
+    from ..live.clock import DEFAULT_FPS
+    from ..live.runner import DEFAULT_LOOKAHEAD
     from ..live.workers import WorkerPool
 
     if args.stdin:
@@ -219,12 +221,14 @@ async def _serve_workers(args: argparse.Namespace, config: ServeConfig) -> int:
     except BaseException:
         await pool.close()
         raise
-    shares = "; ".join(
-        f"w{i}: {', '.join(s.name for s in plan.streams)}" for i, plan in enumerate(pool.plans)
-    )
+    def share(names: list[str]) -> str:
+        return ", ".join(names) if len(names) <= 4 else f"{', '.join(names[:3])} and {len(names) - 3} more"
+
+    shares = "; ".join(f"w{i}: {share([s.name for s in plan.streams])}" for i, plan in enumerate(pool.plans))
+    lookahead = DEFAULT_LOOKAHEAD if config.lookahead is None else config.lookahead
     print(
         f"dam-live serve: listening on ws {pool.url} | {len(pool.plans)} workers ({shares}) | "
-        f"{config.fps or 60:g} fps, lookahead {0.1 if config.lookahead is None else config.lookahead:g} s",
+        f"{config.fps or DEFAULT_FPS:g} fps, lookahead {lookahead:g} s",
         file=sys.stderr, flush=True,
     )
     try:

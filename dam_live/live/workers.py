@@ -412,6 +412,11 @@ async def _worker(job: WorkerJob, control: socket.socket) -> int:
         raise ConfigError(f"cannot open a socket: {error.strerror or error}") from None
     adopting: set[asyncio.Task] = set()
 
+    def adopted(task: asyncio.Task) -> None:
+        adopting.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            logger.error("could not take a connection: %s", task.exception())
+
     def on_control() -> None:
         try:
             message, fds, _, _ = socket.recv_fds(control, 64, 16)
@@ -422,7 +427,7 @@ async def _worker(job: WorkerJob, control: socket.socket) -> int:
         for fd in fds:
             task = loop.create_task(server.ws.adopt(socket.socket(fileno=fd)))
             adopting.add(task)
-            task.add_done_callback(adopting.discard)
+            task.add_done_callback(adopted)
         if not message and not fds:  # the parent has gone: so does the worker
             loop.remove_reader(control)
             server.stop()
