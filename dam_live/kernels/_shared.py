@@ -162,6 +162,19 @@ def _accumulate(t, k, mu, dur, dspan, g, normalised, coef, span_before, span_aft
         span = (span_before[k, 0] if tau <= 0.0 else span_after[k, 0]) * dspan
         if abs(tau) > truncation * span:
             return
+    else:
+        # Past its truncation in every channel (an instance far from t): nothing
+        # to add, so no animeme to evaluate. The scan stops at the first channel
+        # it reaches, which for a near instance is the first.
+        reached = False
+        for c in range(n_channels):
+            tau = _plateau_tau(dt - offset[k, c], dur, duration_cap, plateau)
+            span = (span_before[k, c] if tau <= 0.0 else span_after[k, c]) * dspan
+            if abs(tau) <= truncation * span:
+                reached = True
+                break
+        if not reached:
+            return
     u = _animeme_time(dt, dur, min_duration, hold[k])[0]
     u = min(max(u, -clamp), clamp)
     # Horner, vectorised over channels: acc = A_k(u); cubics (the shipped
