@@ -38,12 +38,28 @@ import numpy as np
 
 from ..errors import BenchmarkError
 from ..wire.messages import PhonemesMessage, UtteranceMessage
-from .live import _TEXT, _config, _Peers, _percentiles, _read_cpu, _ServerThread, _thread_cpu_clock
+from .live import _TEXT, _config, _Peers, _read_cpu, _ServerThread, _thread_cpu_clock
 
 __all__ = ["run_soak"]
 
 #: An utterance counts as shown when the stream's JawOpen rose this far above its rest pose.
 _OPEN_JAW = 0.1
+
+
+#: The whole run's due-to-wire histogram: bins of this many milliseconds, and how many.
+_WIRE_BIN_MS = 0.01
+_WIRE_BINS = 100_000
+
+
+def _histogram_percentiles(bins: np.ndarray) -> dict[str, float]:
+    """n, p50, p99 and max (ms, to the bin's upper edge; the last bin holds
+    everything from 1 s up) of a due-to-wire histogram."""
+    n = int(bins.sum())
+    if n == 0:
+        return {"n": 0}
+    cumulative = np.cumsum(bins)
+    edge = lambda q: float((np.searchsorted(cumulative, q * n) + 1) * _WIRE_BIN_MS)  # noqa: E731
+    return {"n": n, "p50": edge(0.5), "p99": edge(0.99), "max": float((np.flatnonzero(bins)[-1] + 1) * _WIRE_BIN_MS)}
 
 
 def _rss_bytes() -> int:
@@ -132,15 +148,18 @@ def run_soak(
             cpu_clock = _thread_cpu_clock(server.thread)
             counts: dict[str, Any] = {}
 
-            wire_all: list[float] = []
+            # The whole run's due-to-wire times as a histogram (10 us bins up to
+            # 1 s): fixed memory, so the soak's own bookkeeping does not grow its RSS.
+            wire_bins = np.zeros(_WIRE_BINS + 1, dtype=np.int64)
 
             def wire_since() -> np.ndarray:
                 # popleft is atomic: the server's thread appends meanwhile
                 taken, queue = [], server.server.wire_seconds
                 while queue:
                     taken.append(queue.popleft())
-                wire_all.extend(taken)
-                return np.asarray(taken) * 1e3
+                ms = np.asarray(taken) * 1e3
+                np.add.at(wire_bins, np.minimum((ms / _WIRE_BIN_MS).astype(np.int64), _WIRE_BINS), 1)
+                return ms
 
             def sample() -> dict[str, Any]:
                 clock = server.runner.clock.stats()
@@ -153,7 +172,7 @@ def run_soak(
             def begin() -> None:
                 counts["last"] = sample()
                 wire_since()
-                wire_all.clear()
+                wire_bins[:] = 0
 
             def measure() -> tuple[int, int]:
                 return peers.measure(server.port, seconds, begin)
@@ -215,5 +234,5 @@ def run_soak(
         "ws_messages_received": outcome["received"],
         "vmc_datagrams_received": outcome["datagrams"],
         # from a tick being due to its datagrams sent (and WebSocket messages queued)
-        "due_to_wire_ms": _percentiles(wire_all) if wire_all else {},
+        "due_to_wire_ms": _histogram_percentiles(wire_bins),
     }
