@@ -47,13 +47,17 @@ the WebSocket port answers 503; GET /healthz stays 200), the streams finish
 what they were given (at most --drain-timeout seconds), then WebSocket
 clients are closed with code 1012 so that they reconnect, to another
 replica; a second SIGTERM stops at once. deploy/ has an HAProxy
-configuration and Kubernetes manifests for several replicas.
+configuration and Kubernetes manifests for several replicas. --workers N
+uses N cores: the streams of --config are split over N processes behind
+the one port, and each connection goes to the process of the stream its
+URL names (ws://HOST:PORT/?stream=NAME).
 
 examples:
   dam-live serve
   dam-live serve --ws 127.0.0.1:8765 --vmc 127.0.0.1:39540 --retarget arkit
   dam-live serve --stdin --vrchat 127.0.0.1:9000 < phonemes.jsonl
   dam-live serve --config avatars.json
+  dam-live serve --config avatars.json --workers 4
 """
 
 
