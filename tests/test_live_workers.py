@@ -147,48 +147,58 @@ def _raw_request(port: int, stream: str) -> bytes:
     return f"GET /?stream={stream} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n".encode()
 
 
+def _from(host: str, port: int) -> socket.socket:
+    """A connection to the parent from another loopback address (127.0.0.0/8 is all loopback)."""
+    return socket.create_connection(("127.0.0.1", port), source_address=(host, 0))
+
+
+async def _answer(sock: socket.socket) -> bytes:
+    sock.settimeout(5)
+    return await asyncio.to_thread(sock.recv, 200)
+
+
 @pytest.mark.slow  # two worker processes
 @pytest.mark.network
 @pytest.mark.timeout(120)
 def test_silent_connections_cannot_hold_the_door_and_a_slow_request_line_still_arrives():
     async def scenario():
         pool = WorkerPool(_config(["a", "b"], token=None), workers=2, instance="t", drain_timeout=1.0,
-                          head_timeout=0.6, max_pending=2)
+                          head_timeout=0.8, max_pending=3, max_pending_per_address=2)
         await pool.start()
         try:
-            squatters = [socket.create_connection(("127.0.0.1", pool.port)) for _ in range(2)]
-            await asyncio.sleep(0.2)
-            third = socket.create_connection(("127.0.0.1", pool.port))
-            third.settimeout(5)
-            busy = await asyncio.to_thread(third.recv, 200)  # no room while two wait for their line
-            await asyncio.sleep(0.8)  # ... but they only wait head_timeout
-            for squatter in squatters:
-                squatter.settimeout(5)
-                assert await asyncio.to_thread(squatter.recv, 200) == b""  # closed by the parent
-            # a request line in two parts is routed once it is whole: to b's worker
-            slow = socket.create_connection(("127.0.0.1", pool.port))
-            request = _raw_request(pool.port, "b")
+            port = pool.port
+            squatters = [_from("127.0.0.1", port) for _ in range(2)]
+            await asyncio.sleep(0.1)
+            same_host = _from("127.0.0.1", port)  # a third from one address: no room for it ...
+            per_address = await _answer(same_host)
+            # ... while another address still gets in: a request line in two parts,
+            # routed once it is whole (to b's worker)
+            slow = _from("127.0.0.2", port)
+            request = _raw_request(port, "b")
             slow.sendall(request[:9])
-            await asyncio.sleep(0.15)
+            await asyncio.sleep(0.1)
+            full = await _answer(_from("127.0.0.3", port))  # three waiting: no room at all
             slow.sendall(request[9:] + b"Upgrade: websocket\r\nConnection: Upgrade\r\n"
                          b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")
-            slow.settimeout(5)
-            answer = await asyncio.to_thread(slow.recv, 200)
+            upgraded = await _answer(slow)
+            await asyncio.sleep(1.0)  # the squatters only wait head_timeout
+            closed = [await _answer(squatter) for squatter in squatters]
             async with connect(f"{pool.url}?stream=a") as client:
                 welcome = await _welcome(client)
-            for s in [third, slow]:
+            for s in [same_host, slow, *squatters]:
                 s.close()
-            return busy, answer, welcome, pool.stats()
+            return per_address, full, upgraded, closed, welcome, pool.stats()
         finally:
             pool.stop()
             await pool.run()
             await pool.close()
 
-    busy, answer, welcome, stats = asyncio.run(scenario())
-    assert busy.startswith(b"HTTP/1.1 503")
-    assert answer.startswith(b"HTTP/1.1 101")
+    per_address, full, upgraded, closed, welcome, stats = asyncio.run(scenario())
+    assert per_address.startswith(b"HTTP/1.1 503") and full.startswith(b"HTTP/1.1 503")
+    assert upgraded.startswith(b"HTTP/1.1 101")
+    assert closed == [b"", b""]  # closed by the parent
     assert welcome["server"] == "t/w0"
-    assert stats["routed"] == [1, 1] and stats["dropped"] == 3  # one turned away, two timed out
+    assert stats["routed"] == [1, 1] and stats["dropped"] == 4  # two turned away, two timed out
 
 
 @pytest.mark.slow  # two worker processes

@@ -54,8 +54,10 @@ logger = logging.getLogger(__name__)
 MAX_REQUEST_LINE = 4096
 #: Seconds a new connection has to send its request line.
 HEAD_TIMEOUT = 5.0
-#: Connections at once whose request line the parent is still waiting for.
+#: Connections at once whose request line the parent is still waiting for ...
 MAX_PENDING = 64
+#: ... and from one address (so one host cannot take them all).
+MAX_PENDING_PER_ADDRESS = 8
 #: Seconds a worker has to start (loading the model; numba's cache may be cold).
 START_TIMEOUT = 300.0
 
@@ -146,6 +148,8 @@ class WorkerPool:
         Connections waiting for their request line at once; more are
         answered 503 (they cannot hold the others out for long: see
         *head_timeout*).
+    max_pending_per_address : int, default MAX_PENDING_PER_ADDRESS
+        The same, from one address: one host cannot take every place.
     """
 
     def __init__(
@@ -158,6 +162,7 @@ class WorkerPool:
         duration: float | None = None,
         head_timeout: float = HEAD_TIMEOUT,
         max_pending: int = MAX_PENDING,
+        max_pending_per_address: int = MAX_PENDING_PER_ADDRESS,
     ) -> None:
         if not hasattr(socket, "send_fds") or not hasattr(socket, "AF_UNIX"):
             raise ConfigError("--workers passes connections over Unix sockets: not available on this platform")
@@ -168,6 +173,9 @@ class WorkerPool:
         self.duration = duration
         self.head_timeout = head_timeout
         self.max_pending = max_pending
+        self.max_pending_per_address = max_pending_per_address
+        self._pending_of: dict[Any, int] = {}  # address -> connections waiting for their line
+        self._address_of: dict[socket.socket, Any] = {}
         self.owners = {s.name: i for i, plan in enumerate(self.plans) for s in plan.streams}
         self.processes: list[Any] = []
         self.exit_codes: list[int | None] = []
@@ -300,17 +308,21 @@ class WorkerPool:
     def _accept(self) -> None:
         for _ in range(64):  # a burst at a time: the loop stays responsive
             try:
-                conn, _ = self._listen.accept()
+                conn, peer = self._listen.accept()
             except (BlockingIOError, InterruptedError):
                 return
             except OSError as error:  # out of file descriptors, ...
                 logger.warning("accept failed: %s", error)
                 return
-            if len(self._pending) >= self.max_pending:
+            address = peer[0] if isinstance(peer, tuple) else peer
+            if (len(self._pending) >= self.max_pending
+                    or self._pending_of.get(address, 0) >= self.max_pending_per_address):
                 self.dropped += 1
                 self._answer(conn, _BUSY)
                 continue
             conn.setblocking(False)
+            self._address_of[conn] = address
+            self._pending_of[address] = self._pending_of.get(address, 0) + 1
             self._pending[conn] = self._loop.call_later(self.head_timeout, self._expire, conn)
             self._loop.add_reader(conn, self._peek, conn)
 
@@ -337,7 +349,7 @@ class WorkerPool:
             self._loop.call_later(0.02, self._rewatch, conn)
             return
         worker = route(head[:end], self.owners)
-        self._pending.pop(conn).cancel()
+        self._forget(conn)
         try:
             socket.send_fds(self._controls[worker], [b"c"], [conn.fileno()])
             self.routed[worker] += 1
@@ -357,10 +369,19 @@ class WorkerPool:
             self.dropped += 1
             self._drop(conn)
 
-    def _drop(self, conn: socket.socket, answer: bytes | None = None) -> None:
+    def _forget(self, conn: socket.socket) -> None:
+        """conn no longer waits for its request line."""
         handle = self._pending.pop(conn, None)
         if handle is not None:
             handle.cancel()
+        address = self._address_of.pop(conn, None)
+        if address is not None:
+            left = self._pending_of.pop(address, 1) - 1
+            if left > 0:
+                self._pending_of[address] = left
+
+    def _drop(self, conn: socket.socket, answer: bytes | None = None) -> None:
+        self._forget(conn)
         if self._loop is not None:
             self._loop.remove_reader(conn)
         if answer is not None:
