@@ -11,7 +11,9 @@ With ``--workers N`` the command's process becomes a small parent that:
   one, or for a name no worker has, the first stream's worker, which
   answers as a single server would: the default stream, or 404): the file
   descriptor goes over a Unix socket (SCM_RIGHTS), so frames and messages
-  never pass through the parent;
+  never pass through the parent. At most 64 connections (8 from one
+  address) may wait for their request line, each for 5 s; more are
+  answered 503, a line over 4 kB 400;
 - forwards SIGTERM (drain) and SIGINT (stop) to every worker and exits
   when they have: 0 when all did cleanly. A worker that dies stops the
   others, and the parent exits 1 (a supervisor restarts the replica).
