@@ -170,6 +170,22 @@ def test_flags_build_streams_and_outputs():
         build(build_parser().parse_args(["serve", "--events-per-second", "-1"]))
 
 
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--workers", "2"], "at most 1"),  # the default config has one stream
+        (["--workers", "0"], "positive whole number"),
+        (["--workers", "2", "--stdin"], "cannot split stdin"),
+        (["--workers", "2", "--osc-in", "127.0.0.1:0"], "cannot split OSC"),
+    ],
+)
+def test_workers_that_cannot_work_are_refused_before_anything_starts(flags, message):
+    from dam_live.cli.serve import run
+
+    with pytest.raises(ConfigError, match=message):
+        run(build_parser().parse_args(["serve", "--ws", "127.0.0.1:0", *flags]))
+
+
 def test_an_empty_token_is_an_error_not_no_authentication(monkeypatch):
     args = build_parser().parse_args(["serve", "--token", ""])
     with pytest.raises(ConfigError, match="--token is empty"):
