@@ -38,17 +38,27 @@ class Clock(Protocol):
         """Return once ``now() >= deadline`` (or soon after)."""
 
 
+#: Seconds at the end of a wait that :class:`MonotonicClock` sleeps with
+#: :func:`time.sleep` instead of asyncio: asyncio's timers wake 1-2 ms late
+#: (epoll's timeout is whole milliseconds), time.sleep within about 0.1 ms.
+#: The loop is blocked for at most this long (the GIL is released).
+PRECISE_TAIL = 0.002
+
+
 class MonotonicClock:
-    """The real clock: :func:`time.monotonic` and :func:`asyncio.sleep`."""
+    """The real clock: :func:`time.monotonic`, :func:`asyncio.sleep`, and a
+    short blocking sleep for the last :data:`PRECISE_TAIL` seconds of a wait."""
 
     def now(self) -> float:
         return time.monotonic()
 
     async def sleep_until(self, deadline: float) -> None:
         delay = deadline - time.monotonic()
-        # asyncio's timers have about 1 ms resolution; sleeping 0 still yields
-        # to other tasks, which the server loop needs.
-        await asyncio.sleep(delay if delay > 0 else 0)
+        # Sleeping 0 still yields to other tasks, which the server loop needs.
+        await asyncio.sleep(delay - PRECISE_TAIL if delay > PRECISE_TAIL else 0)
+        rest = deadline - time.monotonic()
+        if rest > 0:
+            time.sleep(rest)
 
 
 class ManualClock:
