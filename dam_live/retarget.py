@@ -114,6 +114,9 @@ __all__ = [
     "Retargeter",
 ]
 
+#: Rows per matrix product in :meth:`Retargeter.apply_block` (see there).
+_BLAS_ROWS = 256
+
 logger = logging.getLogger(__name__)
 
 #: The 52 ARKit blend shapes in Live Link Face's order (index 0-51).
@@ -607,7 +610,14 @@ class Retargeter:
         if bad_rows.any():
             weights = np.nan_to_num(weights, nan=0.0, posinf=0.0, neginf=0.0)
             self._count_nonfinite(int(bad_rows.sum()))
-        out = np.clip(weights @ self.matrix.T, self.lo, self.hi)
+        # In blocks of rows small enough that OpenBLAS keeps to one thread: from
+        # about 600 rows on it starts a second, whose busy-waiting doubled a
+        # many-stream server's CPU (and took the core of another worker).
+        out = np.empty((weights.shape[0], self.matrix.shape[0]))
+        matrix_t = self.matrix.T
+        for row in range(0, weights.shape[0], _BLAS_ROWS):
+            np.dot(weights[row : row + _BLAS_ROWS], matrix_t, out=out[row : row + _BLAS_ROWS])
+        np.clip(out, self.lo, self.hi, out=out)
         return np.nan_to_num(out, copy=False, nan=0.0)
 
     def as_dict(self, values: np.ndarray) -> dict[str, float]:

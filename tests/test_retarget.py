@@ -140,9 +140,10 @@ def test_apply_is_clipped_matrix_product(rng):
     assert r.apply(x, out=out) is out
 
 
-def test_apply_block_equals_frame_by_frame(rng):
-    r = Retargeter(MOUTH, "vrm1")
-    block = rng.random((30, len(MOUTH)))
+@pytest.mark.parametrize("rows", [30, 256, 1000])  # 1000: several of the blocks BLAS gets at once
+def test_apply_block_equals_frame_by_frame(rng, rows):
+    r = Retargeter(MOUTH, "arkit")
+    block = rng.random((rows, len(MOUTH))) * 1.5 - 0.2
     np.testing.assert_allclose(r.apply_block(block), np.stack([r.apply(row) for row in block]))
 
 
