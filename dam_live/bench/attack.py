@@ -40,8 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import BenchmarkError
-from .live import _interrupt
+from .live import _interrupt, _wait_for_url
 
 __all__ = ["ATTACKS", "measure_attacks"]
 
@@ -194,25 +193,3 @@ def measure_attacks(*, quick: bool = False, progress=None) -> dict[str, Any]:
     finally:
         # SIGINT stops at once; SIGTERM would drain, waiting for the attackers' far-ahead events.
         _interrupt(proc, 10)
-
-
-def _wait_for_url(proc: subprocess.Popen, timeout: float = 60.0) -> str:
-    import re
-
-    deadline = time.monotonic() + timeout
-    seen = ""
-    while time.monotonic() < deadline:
-        line = proc.stderr.readline()
-        if not line:
-            if proc.poll() is not None:
-                raise BenchmarkError(f"dam-live serve exited: {seen[-500:]}")
-            continue
-        seen += line
-        match = re.search(r"ws (ws://127\.0\.0\.1:\d+/)", line)
-        if match:
-            # Keep draining stderr so the server never blocks on a full pipe.
-            import threading
-
-            threading.Thread(target=lambda: [None for _ in proc.stderr], daemon=True).start()
-            return match.group(1)
-    raise BenchmarkError(f"dam-live serve did not start in {timeout:g} s: {seen[-500:]}")

@@ -389,8 +389,7 @@ class _Peers:
     multiprocessing's spawn would re-run ``python -m dam_live``)."""
 
     def __init__(self) -> None:
-        root = str(Path(__file__).resolve().parents[2])  # the folder holding dam_live
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
+        env = _child_env()
         self.process = subprocess.Popen(
             [sys.executable, "-c", "from dam_live.bench.live import _peer_main; _peer_main()"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
@@ -517,6 +516,35 @@ def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: flo
         "on_schedule": bool(tick_times) and work_p95 < period_ms and late_fraction <= _LATE_FRACTION
         and clock["skipped"] <= _SKIP_FRACTION * total,
     }
+
+
+def _child_env(**extra: str) -> dict:
+    """The environment of a benchmark's child process: this checkout's
+    dam_live first on the path (it may not be installed), plus *extra*."""
+    root = str(Path(__file__).resolve().parents[2])  # the folder holding dam_live
+    return dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])), **extra)
+
+
+def _wait_for_url(proc: subprocess.Popen, timeout: float = 60.0) -> str:
+    """The ``ws://127.0.0.1:PORT/`` a ``dam-live serve`` child prints on
+    stderr when it listens; then stderr is drained in a thread, so the
+    server never blocks on a full pipe."""
+    import re
+
+    deadline = time.monotonic() + timeout
+    seen = ""
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if not line:
+            if proc.poll() is not None:
+                raise BenchmarkError(f"dam-live serve exited: {seen[-500:]}")
+            continue
+        seen += line
+        match = re.search(r"ws (ws://127\.0\.0\.1:\d+/)", line)
+        if match:
+            threading.Thread(target=lambda: [None for _ in proc.stderr], daemon=True).start()
+            return match.group(1)
+    raise BenchmarkError(f"dam-live serve did not start in {timeout:g} s: {seen[-500:]}")
 
 
 def _interrupt(proc: subprocess.Popen, timeout: float) -> None:

@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..errors import BenchmarkError
-from .live import _TEXT, _interrupt, _UdpCounter
+from .live import _TEXT, _child_env, _interrupt, _UdpCounter, _wait_for_url
 
 __all__ = ["run_workers_benchmark"]
 
@@ -48,11 +48,6 @@ _DELIVERED = 0.95
 #: ... and no server process was busy more than this share of a core.
 _MAX_UTILISATION = 0.9
 _WARM_UP_S = 1.0
-
-
-def _env() -> dict:
-    root = str(Path(__file__).resolve().parents[2])  # the folder holding dam_live
-    return dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -73,20 +68,6 @@ def _children(pid: int) -> list[int]:
         return []
 
 
-def _read_line(proc: subprocess.Popen, needle: str, timeout: float) -> str:
-    deadline = time.monotonic() + timeout
-    seen = []
-    while time.monotonic() < deadline:
-        line = proc.stderr.readline()
-        if not line:
-            break
-        seen.append(line)
-        if needle in line:
-            return line
-    proc.kill()
-    raise BenchmarkError(f"dam-live serve did not start (no {needle!r}); it said:\n{''.join(seen)}")
-
-
 def _trial(workers: int, n_streams: int, *, seconds: float, fps: float, lookahead: float, sink: _UdpCounter) -> dict:
     names = [f"s{i}" for i in range(n_streams)]
     config = {
@@ -102,15 +83,14 @@ def _trial(workers: int, n_streams: int, *, seconds: float, fps: float, lookahea
         if workers > 1:
             command += ["--workers", str(workers)]
         server = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.PIPE, text=True, env=_env())
+                                  stderr=subprocess.PIPE, text=True, env=_child_env())
         try:
-            line = _read_line(server, "ws ws://127.0.0.1:", 180)
-            port = int(line.split("ws ws://127.0.0.1:")[1].split("/")[0])
+            port = int(_wait_for_url(server, 180).rstrip("/").rsplit(":", 1)[1])
             groups = [names[w::workers] for w in range(workers)]
             job = {"port": port, "groups": groups, "seconds": seconds, "warm_up": _WARM_UP_S}
             feeder = subprocess.Popen(
                 [sys.executable, "-c", "from dam_live.bench.workers import _feeder_main; _feeder_main()",
-                 json.dumps(job)], stdout=subprocess.PIPE, text=True, env=_env(),
+                 json.dumps(job)], stdout=subprocess.PIPE, text=True, env=_child_env(),
             )  # fmt: skip
             try:
                 started = json.loads(feeder.stdout.readline() or "{}")

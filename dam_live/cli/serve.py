@@ -14,6 +14,7 @@ import os
 import signal
 import socket
 import sys
+from typing import Any, Callable
 
 from ..errors import ConfigError
 from ..live.config import DEFAULT_DRAIN_TIMEOUT, ServeConfig, config_from_flags
@@ -149,19 +150,14 @@ def run(args: argparse.Namespace) -> int:
     return asyncio.run(_serve(args, config))
 
 
-async def _serve(args: argparse.Namespace, config: ServeConfig) -> int:
+async def _start(server: Any, *, stop: Callable[[], None], drain: Callable[[], None]) -> None:
+    """SIGINT stops, SIGTERM drains; then start *server* (a LiveServer or a
+    WorkerPool), closing it again if that fails (a socket that cannot be
+    opened is a ConfigError)."""
     import asyncio
 
-    from ..live.clock import MonotonicClock
-    from ..live.inputs import OscInSource
-    from ..live.server import build_server
-
-    server = build_server(config, clock=MonotonicClock(), stdin=args.stdin)
-    if server.ws is not None:
-        server.ws.instance = args.instance if args.instance else socket.gethostname()
     loop = asyncio.get_running_loop()
-    handlers = {signal.SIGINT: server.stop, signal.SIGTERM: lambda: server.drain(args.drain_timeout)}
-    for sig, handler in handlers.items():
+    for sig, handler in {signal.SIGINT: stop, signal.SIGTERM: drain}.items():
         try:
             loop.add_signal_handler(sig, handler)
         except (NotImplementedError, RuntimeError):  # not on this platform / thread
@@ -174,6 +170,17 @@ async def _serve(args: argparse.Namespace, config: ServeConfig) -> int:
     except BaseException:
         await server.close()
         raise
+
+
+async def _serve(args: argparse.Namespace, config: ServeConfig) -> int:
+    from ..live.clock import MonotonicClock
+    from ..live.inputs import OscInSource
+    from ..live.server import build_server
+
+    server = build_server(config, clock=MonotonicClock(), stdin=args.stdin)
+    if server.ws is not None:
+        server.ws.instance = args.instance if args.instance else socket.gethostname()
+    await _start(server, stop=server.stop, drain=lambda: server.drain(args.drain_timeout))
     runner = server.runner
     parts = []
     if server.ws is not None:
@@ -199,8 +206,6 @@ async def _serve(args: argparse.Namespace, config: ServeConfig) -> int:
 
 
 async def _serve_workers(args: argparse.Namespace, config: ServeConfig) -> int:
-    import asyncio
-
     from ..live.clock import DEFAULT_FPS
     from ..live.runner import DEFAULT_LOOKAHEAD
     from ..live.workers import WorkerPool
@@ -211,20 +216,7 @@ async def _serve_workers(args: argparse.Namespace, config: ServeConfig) -> int:
         config, workers=args.workers, instance=args.instance or socket.gethostname(),
         drain_timeout=args.drain_timeout, duration=args.duration,
     )  # fmt: skip
-    loop = asyncio.get_running_loop()
-    for sig, handler in {signal.SIGINT: pool.stop, signal.SIGTERM: pool.drain}.items():
-        try:
-            loop.add_signal_handler(sig, handler)
-        except (NotImplementedError, RuntimeError):  # not on this platform / thread
-            pass
-    try:
-        await pool.start()
-    except OSError as error:
-        await pool.close()
-        raise ConfigError(f"cannot open a socket: {error.strerror or error}") from None
-    except BaseException:
-        await pool.close()
-        raise
+    await _start(pool, stop=pool.stop, drain=pool.drain)
     def share(names: list[str]) -> str:
         return ", ".join(names) if len(names) <= 4 else f"{', '.join(names[:3])} and {len(names) - 3} more"
 
