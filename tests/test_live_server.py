@@ -540,3 +540,95 @@ def test_a_vmc_output_s_datagram_size_comes_from_its_config():
     config = config_from_dict({"streams": [{"outputs": [{"type": "vmc", "max_datagram": 1472}, {"type": "vmc", "port": 39540}]}]})
     lan_sized, loopback = build_server(config, clock=ManualClock(0.0)).runner.outputs()
     assert (lan_sized.max_datagram, loopback.max_datagram) == (1472, 65507)
+
+
+# -- ticks prepared ahead of their due time ---------------------------------------------------------
+class SteppingClock:
+    """A virtual clock that can wait without yielding, as the real one: every
+    wait jumps to its deadline (after a yield, for the asynchronous one)."""
+
+    def __init__(self, start: float = 0.0) -> None:
+        self.t = start
+        self.blocked: list[float] = []
+        self.on_block = None  # called at the start of each blocking wait
+
+    def now(self) -> float:
+        return self.t
+
+    async def sleep_until(self, deadline: float) -> None:
+        await asyncio.sleep(0)
+        self.t = max(self.t, deadline)
+
+    def block_until(self, deadline: float) -> None:
+        self.blocked.append(deadline)
+        if self.on_block is not None:
+            self.on_block()
+        self.t = max(self.t, deadline)
+
+
+def _recorded_server(model, clock, **options):
+    """A server on *clock* that records when each tick was stepped, delivered and due."""
+    runner = LiveRunner([StreamSpec("main", model, outputs=[CollectingOutput()])], t0=clock.now())
+    server = LiveServer(runner, clock=clock, **options)
+    log = {"stepped": [], "delivered": [], "due": [], "gate": []}
+    step, deliver = runner.step, server.deliver
+
+    def recording_step(now):
+        result = step(now)
+        if result is not None:
+            log["stepped"].append(clock.now())
+        return result
+
+    def recording_deliver(pairs):
+        log["delivered"].append(clock.now())
+        deliver(pairs)
+
+    runner.step, server.deliver = recording_step, recording_deliver
+    server.on_tick = lambda result: log["due"].append(result.tick.time)
+    if isinstance(clock, SteppingClock):
+        clock.on_block = lambda: log["gate"].append(server._inbound_gate())
+    return server, log
+
+
+def test_a_tick_is_prepared_before_it_is_due_and_delivered_at_its_due_time(model):
+    clock = SteppingClock(10.0)
+    server, log = _recorded_server(model, clock)
+    assert server.prepare_ahead  # the clock can block: on by default
+    asyncio.run(server.run(duration=30 / FPS))
+    stepped, delivered, due = (np.array(log[k]) for k in ("stepped", "delivered", "due"))
+    assert len(due) >= 29
+    np.testing.assert_allclose(delivered, due, atol=1e-9)  # at the due time, never before
+    # earlier (but the first, due as the run starts), by at most half a frame
+    assert np.all(stepped[1:] < due[1:]) and np.all(stepped <= due) and np.all(stepped >= due - 0.5 / FPS)
+    assert 0 < server.ahead <= 0.5 / FPS
+    assert clock.blocked  # the last moment before delivery is a wait that lets nothing else run
+    # Messages that arrive while a prepared tick waits are held for it (they would make it late).
+    assert server._inbound_gate() is None
+    assert log["gate"] and all(gate is not None for gate in log["gate"])
+
+
+def test_without_prepare_ahead_a_tick_is_computed_when_it_is_due(model):
+    clock = SteppingClock(10.0)
+    server, log = _recorded_server(model, clock, prepare_ahead=False)
+    asyncio.run(server.run(duration=10 / FPS))
+    assert server.ahead == 0.0 and log["due"]
+    np.testing.assert_allclose(log["stepped"], log["due"], atol=1e-9)
+
+
+def test_prepare_ahead_is_off_on_a_clock_that_cannot_block_and_refused_there(model):
+    runner = LiveRunner([StreamSpec("main", model, outputs=[CollectingOutput()])], t0=0.0)
+    assert LiveServer(runner).prepare_ahead  # the real clock
+    assert not LiveServer(runner, clock=ManualClock()).prepare_ahead
+    with pytest.raises(ConfigError, match="block_until"):
+        LiveServer(runner, clock=ManualClock(), prepare_ahead=True)
+
+
+def test_on_the_real_clock_no_frame_leaves_before_it_is_due(model):
+    from dam_live.live.clock import MonotonicClock
+
+    clock = MonotonicClock()
+    server, log = _recorded_server(model, clock)
+    asyncio.run(server.run(duration=0.25))
+    assert log["due"]
+    assert all(d >= due for d, due in zip(log["delivered"], log["due"]))
+    assert all(s <= d for s, d in zip(log["stepped"], log["delivered"]))

@@ -20,9 +20,9 @@ latency
     Client and server share one process, so onsets come from the server's
     own clock, exactly.
 jitter
-    Frame intervals at 60 fps over *jitter_s* seconds: server tick lateness
-    (handled minus due time), and arrival intervals at a WebSocket client
-    and at a VMC (UDP) receiver.
+    Frame intervals at 60 fps over *jitter_s* seconds: the server's due to
+    wire (a tick's payloads handed to the transports minus its due time),
+    and arrival intervals at a WebSocket client and at a VMC (UDP) receiver.
 streams
     How many 60 fps streams one process sustains with VMC and WebSocket
     output, every stream speaking continuously: the stream count doubles
@@ -49,7 +49,7 @@ streams
 
 ``summary`` repeats the headline figures: latency added beyond the
 lookahead (p50, p99), frame-interval jitter p99 at the WebSocket and VMC
-clients and server tick lateness p99 (milliseconds), and the streams
+clients and the server's due to wire p99 (milliseconds), and the streams
 sustained.
 
 The latency and jitter clients share the process with the server (Python
@@ -224,12 +224,15 @@ def _latency_and_jitter(*, samples: int, jitter_s: float, fps: float, lookahead:
     vmc = _UdpCounter(timestamps=True)
     lateness: list[float] = []
     config = _config([("main", ["ws", ("vmc", vmc.port)])], fps=fps, lookahead=lookahead)
+    started: dict[str, Any] = {}
 
-    def on_tick(result) -> None:
-        lateness.append(result.tick.late)
+    def on_tick(result) -> None:  # after the tick's payloads went to the transports
+        if "server" in started:
+            lateness.append(started["server"].server.wire_seconds[-1])
 
     results: dict[str, Any] = {}
     with _ServerThread(config, on_tick=on_tick) as server:
+        started["server"] = server
         runner = server.runner
         clock = server.clock  # the server's clock: client and server share this process
 
@@ -315,7 +318,7 @@ def _latency_and_jitter(*, samples: int, jitter_s: float, fps: float, lookahead:
                 results["jitter"] = {
                     "duration_s": jitter_s,
                     "fps": fps,
-                    "server_tick_lateness_ms": _percentiles(lateness),
+                    "server_due_to_wire_ms": _percentiles(lateness),
                     "ws_interval_error_ms": _interval_stats(ws_intervals, period),
                     "vmc_interval_error_ms": _interval_stats(vmc_intervals, period),
                     "skipped_ticks": runner.clock.skipped - skipped_before,
@@ -694,7 +697,7 @@ def _summary(results: dict) -> dict:
         "added_beyond_lookahead_p99_ms": added.get("p99"),
         "ws_jitter_p99_ms": jitter["ws_interval_error_ms"].get("p99"),
         "vmc_jitter_p99_ms": jitter["vmc_interval_error_ms"].get("p99"),
-        "server_tick_lateness_p99_ms": jitter["server_tick_lateness_ms"].get("p99"),
+        "server_due_to_wire_p99_ms": jitter["server_due_to_wire_ms"].get("p99"),
         "streams_sustained": streams["max_sustained_streams"],
         "streams_on_schedule": streams["max_on_schedule_streams"],
         "streams_limit_reached": streams["limit_reached"],

@@ -56,6 +56,12 @@ class MonotonicClock:
         delay = deadline - time.monotonic()
         # Sleeping 0 still yields to other tasks, which the server loop needs.
         await asyncio.sleep(delay - PRECISE_TAIL if delay > PRECISE_TAIL else 0)
+        self.block_until(deadline)
+
+    def block_until(self, deadline: float) -> None:
+        """Wait until *deadline* without yielding to other tasks (a blocking
+        :func:`time.sleep`, within about 0.1 ms): for the moment between a
+        tick's frames being ready and their due time."""
         rest = deadline - time.monotonic()
         if rest > 0:
             time.sleep(rest)

@@ -51,7 +51,7 @@ from .. import kernels
 from ..errors import ConfigError
 from ..model import load_default_model, load_model
 from ..wire.messages import Message
-from .clock import DEFAULT_FPS, Clock, MonotonicClock
+from .clock import DEFAULT_FPS, PRECISE_TAIL, Clock, MonotonicClock
 from .config import DEFAULT_DRAIN_TIMEOUT, OutputConfig, ServeConfig, is_loopback
 from .inputs import OscInSource, StdinSource
 from .outputs import (
@@ -77,6 +77,13 @@ __all__ = ["LiveServer", "build_server", "build_stream_specs", "build_output", "
 
 #: Seconds before a tick is due from which inbound WebSocket messages wait for it.
 TICK_MARGIN = 0.002
+
+#: Seconds added to the recent ticks' longest preparation (times
+#: :data:`PREPARE_FACTOR`) to get how early a tick's frames are prepared.
+PREPARE_SLACK = 0.0003
+PREPARE_FACTOR = 1.25
+#: Ticks whose preparation time sets how early the next is prepared.
+PREPARE_WINDOW = 64
 
 logger = logging.getLogger(__name__)
 
@@ -128,6 +135,18 @@ class LiveServer:
     text_out : text file, optional
         Where :class:`~dam_live.live.outputs.TextLine` payloads go (default
         sys.stdout).
+    prepare_ahead : bool, optional
+        Under :meth:`run`, compute and encode each tick's frames shortly
+        before it is due and hand them to the transports at the due time, so
+        that they leave on time however long the tick's work takes (up to
+        half a frame period). How early is learnt from the latest
+        :data:`PREPARE_WINDOW` ticks: their longest preparation times
+        :data:`PREPARE_FACTOR`, plus :data:`PREPARE_SLACK` (about 1 ms with
+        one stream). A message that arrives in between counts toward the
+        next tick, as if it had come that much later. Default: on with a
+        clock that can wait without yielding (``block_until``, as
+        :class:`~dam_live.live.clock.MonotonicClock`), off otherwise (a
+        ManualClock in tests: each tick is computed when it is due).
 
     Call order: ``await server.start()``, then ``await server.run(...)``
     (returns when stopped), then ``await server.close()``; or ``async with``
@@ -145,9 +164,18 @@ class LiveServer:
         sources: Sequence[Any] = (),
         on_tick: Any = None,
         text_out: IO[str] | None = None,
+        prepare_ahead: bool | None = None,
     ) -> None:
         self.runner = runner
         self.clock = clock if clock is not None else MonotonicClock()
+        can_block = callable(getattr(self.clock, "block_until", None))
+        if prepare_ahead and not can_block:
+            raise ConfigError(f"prepare_ahead needs a clock with block_until (MonotonicClock), not {type(self.clock).__name__}")
+        self.prepare_ahead = can_block if prepare_ahead is None else bool(prepare_ahead)
+        #: Seconds before its due time that the next tick is prepared (0: when due).
+        self.ahead = PREPARE_SLACK + 0.001 if self.prepare_ahead else 0.0
+        self._prepare_seconds: deque = deque(maxlen=PREPARE_WINDOW)
+        self._holding = False  # a prepared tick waits for its due time
         self.ws = ws
         self.sources = list(sources)
         self.on_tick = on_tick
@@ -191,7 +219,7 @@ class LiveServer:
         None (go ahead) otherwise, or when :meth:`run` is not running."""
         if self._next_tick is None or self._next_tick.done():
             return None
-        if self.clock.now() < self.runner.next_due() - TICK_MARGIN:
+        if not self._holding and self.clock.now() < self.runner.next_due() - self.ahead - TICK_MARGIN:
             return None
         return self._next_tick
 
@@ -203,12 +231,50 @@ class LiveServer:
         result = runner.step(self.clock.now() if now is None else now)
         if result is None:
             return None
+        self._use_formats()
+        self.deliver(runner.emit(result))
+        return result
+
+    def _use_formats(self) -> None:
+        # Only the frame formats some WebSocket client asked for are encoded.
         if self.ws_outputs:
             formats = self.ws.formats_in_use() if self.ws is not None else frozenset()
             for output in self.ws_outputs:
                 output.formats = formats
-        self.deliver(runner.emit(result))
-        return result
+
+    async def _tick_ahead(self, now: float) -> tuple[TickFrames | None, float]:
+        """Under ``prepare_ahead``: once within :attr:`ahead` of the next
+        tick, step and encode it, wait for its due time, deliver it. Returns
+        the tick (None if not yet) and the seconds spent waiting."""
+        runner = self.runner
+        due = runner.next_due()
+        if now < due - self.ahead:
+            return None, 0.0
+        started = time.perf_counter()
+        result = runner.step(max(now, due))
+        if result is None:
+            return None, 0.0
+        self._use_formats()
+        pairs = runner.emit(result)
+        self._prepare_seconds.append(time.perf_counter() - started)
+        self.ahead = min(0.5 / runner.fps, PREPARE_SLACK + PREPARE_FACTOR * max(self._prepare_seconds))
+        waited = 0.0
+        due = result.tick.time
+        rest = due - self.clock.now()
+        if rest > 0:
+            began = time.perf_counter()
+            self._holding = True
+            try:
+                if rest <= PRECISE_TAIL:  # nothing else may run: it would make the frames late
+                    self.clock.block_until(due)
+                else:
+                    await self.clock.sleep_until(due)
+            finally:
+                self._holding = False
+            waited = time.perf_counter() - began
+        self.deliver(pairs)
+        self.wire_seconds.append(max(0.0, self.clock.now() - due))
+        return result, waited
 
     def deliver(self, pairs: Iterable[tuple[Any, Any]]) -> None:
         """Hand each ``(output, payload)`` to its transport (see the module
@@ -396,9 +462,13 @@ class LiveServer:
                     break
                 started = time.perf_counter()
                 cpu_started = time.thread_time()
-                result = self.tick(now)
+                if self.prepare_ahead:
+                    result, waited = await self._tick_ahead(now)
+                else:
+                    result, waited = self.tick(now), 0.0
+                    if result is not None:
+                        self.wire_seconds.append(result.tick.late + (time.perf_counter() - started))
                 if result is not None:
-                    self.wire_seconds.append(result.tick.late + (time.perf_counter() - started))
                     ticked, self._next_tick = self._next_tick, loop.create_future()
                     ticked.set_result(None)  # the inbound messages that waited for this tick go on
                     if self.on_tick is not None:
@@ -406,13 +476,13 @@ class LiveServer:
                             self.on_tick(result)
                         except Exception:
                             logger.exception("on_tick callback failed")
-                    self.tick_seconds.append(time.perf_counter() - started)
+                    self.tick_seconds.append(time.perf_counter() - started - waited)
                     self.tick_cpu_seconds.append(time.thread_time() - cpu_started)
                     if until is not None and until():
                         break
                 if self._drain_deadline is not None and await self._drained(now):
                     break
-                deadline = runner.next_due()
+                deadline = runner.next_due() - self.ahead
                 if end is not None:
                     deadline = min(deadline, end)
                 sleeper = asyncio.ensure_future(self.clock.sleep_until(deadline))
