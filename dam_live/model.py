@@ -19,6 +19,7 @@ A model file is JSON, human-readable and versioned. Format version 1::
       "taper": absent | true,                             # dominances reach 0 at the truncation (optional)
       "duration_exponent": absent | beta,                 # how spans scale with duration (optional)
       "anticipation_limit": absent | L,                   # no influence before start - L, s (optional)
+      "carryover_limit": absent | R,                      # no influence after end + R, s (optional)
       "min_duration": absent | d_min,                     # floor of the duration in u and spans, s (optional)
       "plateau": absent | P,                              # long phonemes hold their dominance's peak, s (optional)
       "silence_hold": absent | S,                         # silences play half their animeme next to speech, s (optional)
@@ -81,6 +82,12 @@ smoothstep to 1 at the start: a phoneme influences nothing before
 (the live lookahead) then gives exactly the offline output, continuously
 (a phoneme that becomes known does not pop in); a model fitted with the
 limit was fitted on what the streaming evaluator will see.
+
+With ``carryover_limit`` R every dominance is also multiplied by a window
+that is 1 until its phoneme ends and falls with a smoothstep to 0 at
+``end + R``: a phoneme influences nothing R seconds after it ends, so a
+silence longer than R (past its hold) shows only the silence, whatever the
+weights and tails of the phonemes before it.
 
 With ``min_duration`` d_min the normalised time is ``u = (t - mu) /
 max(d, d_min)`` and spans follow ``max(d, d_min)``: a phoneme shorter than
@@ -238,7 +245,7 @@ class KernelArgs(NamedTuple):
     shared_span: bool  # every channel of a class has the same span (each side) and offset
     clamp: float  # the animeme's u is clamped to [-clamp, clamp] (inf: not clamped)
     lead: float  # seconds: an instance starts at mu + lead - dur / 2
-    window: float  # anticipation limit, seconds (inf: none)
+    window: np.ndarray  # [shape=(2,)], seconds: the anticipation and carry-over limits (inf: none)
     min_duration: float  # seconds: u = (t - mu) / max(dur, min_duration)
     duration_cap: float  # seconds
     plateau: float  # seconds of a long phoneme's extra length held at the peak (0: none)
@@ -277,6 +284,8 @@ class DamModel:
     taper : bool, dominances reach zero continuously at the truncation (default False)
     duration_exponent : float in [0, 1], how spans follow the capped duration (default 1)
     anticipation_limit : float or None, seconds before its start an instance may first
+        influence a frame (a window; None: no limit)
+    carryover_limit : float or None, seconds after its end an instance may last
         influence a frame (a window; None: no limit)
     min_duration : float, seconds, floor of the duration in u and the spans (default 0: none)
     plateau : float, seconds, the most of a long phoneme's extra length held at
@@ -324,6 +333,7 @@ class DamModel:
     taper: bool = False
     duration_exponent: float = 1.0
     anticipation_limit: float | None = None
+    carryover_limit: float | None = None
     min_duration: float = 0.0
     plateau: float = 0.0
     silence_hold: float = 0.0
@@ -514,7 +524,10 @@ class DamModel:
             shared_span=shared,
             clamp=float(self.clamp),
             lead=float(self.lead),
-            window=math.inf if self.anticipation_limit is None else float(self.anticipation_limit),
+            window=np.array([
+                math.inf if self.anticipation_limit is None else float(self.anticipation_limit),
+                math.inf if self.carryover_limit is None else float(self.carryover_limit),
+            ]),
             min_duration=float(self.min_duration),
             duration_cap=float(self.duration_cap),
             plateau=float(self.plateau),
@@ -564,6 +577,7 @@ class DamModel:
             **({"taper": True} if self.taper else {}),
             **({} if self.duration_exponent == 1.0 else {"duration_exponent": self.duration_exponent}),
             **({} if self.anticipation_limit is None else {"anticipation_limit": self.anticipation_limit}),
+            **({} if self.carryover_limit is None else {"carryover_limit": self.carryover_limit}),
             **({} if self.min_duration == 0.0 else {"min_duration": self.min_duration}),
             **({} if self.plateau == 0.0 else {"plateau": self.plateau}),
             **({} if self.silence_hold == 0.0 else {"silence_hold": self.silence_hold}),
@@ -732,11 +746,12 @@ def _validate(model: DamModel) -> None:
     if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not 0.0 <= beta <= 1.0:
         raise ModelError(f"duration_exponent: expected a number in [0, 1], got {beta!r}")
     put("duration_exponent", float(beta))
-    limit = model.anticipation_limit
-    if limit is not None:
-        if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not (math.isfinite(limit) and limit > 0):
-            raise ModelError(f"anticipation_limit: expected seconds > 0 (or absent), got {limit!r}")
-        put("anticipation_limit", float(limit))
+    for name in ("anticipation_limit", "carryover_limit"):
+        limit = getattr(model, name)
+        if limit is not None:
+            if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not (math.isfinite(limit) and 0 < limit <= 60):
+                raise ModelError(f"{name}: expected seconds in (0, 60] (or absent), got {limit!r}")
+            put(name, float(limit))
     floor = model.min_duration
     if isinstance(floor, bool) or not isinstance(floor, (int, float)) or not (math.isfinite(floor) and floor >= 0):
         raise ModelError(f"min_duration: expected seconds >= 0, got {floor!r}")

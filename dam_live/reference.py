@@ -87,6 +87,11 @@ def evaluate_reference(
         opens = instances.mu + model.lead - 0.5 * instances.dur - limit  # window opens L before the start
         x = np.clip((t - opens[None, :, None]) / limit, 0.0, 1.0)
         dominance = dominance * (x * x * (3.0 - 2.0 * x))
+    if model.carryover_limit is not None:
+        limit = model.carryover_limit
+        closes = instances.mu + model.lead + 0.5 * instances.dur + limit  # window closes R after the end
+        x = np.clip((closes[None, :, None] - t) / limit, 0.0, 1.0)
+        dominance = dominance * (x * x * (3.0 - 2.0 * x))
     u = np.clip(animeme_time(model, dt[..., 0], instances.dur, cls)[..., None], -model.clamp, model.clamp)
     if model.context_coefficients is None:
         coefficients = model.coefficients[cls]  # (N, M+1, C)

@@ -156,6 +156,8 @@ class StreamingEvaluator:
         self._class_shift = np.maximum(model.offset_array().max(axis=1), 0.0)
         # How far before a future event's onset it can influence frames.
         self._reach_back = model.anticipation()
+        # How far after its end an instance can still influence frames (its carry-over window).
+        self._carry = math.inf if model.carryover_limit is None else model.carryover_limit
         self._slots = _slots if _slots is not None else _Slots(capacity, model.n_channels)
         self._max_speed = model.max_speed
         self._prune_at = max(2, capacity // 2)
@@ -420,7 +422,7 @@ class StreamingEvaluator:
         # A long phoneme's plateau holds the peak for its middle stretch: the
         # dominance's tail starts that much later (as in the kernels' _plateau_tau).
         held = 0.5 * min(duration - model.duration_cap, model.plateau) if duration > model.duration_cap else 0.0
-        s.until[i] = s.mu[i] + self._class_shift[k] + self._class_reach[k] * s.dspan[i] + held
+        s.until[i] = min(s.mu[i] + self._class_shift[k] + self._class_reach[k] * s.dspan[i] + held, end + self._carry)
 
     def _close_open(self, end: float) -> None:
         i = self._open

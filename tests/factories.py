@@ -33,6 +33,7 @@ def random_model(
     taper: bool = False,
     duration_exponent: float = 1.0,
     anticipation_limit: float | None = None,
+    carryover_limit: float | None = None,
     min_duration: float = 0.0,
     plateau: float = 0.0,
     silence_hold: float = 0.0,
@@ -44,7 +45,7 @@ def random_model(
     The options of the general dominance: *offsets* draws centre offsets
     (+-60 ms) of the spans' shape, *power* is a shape exponent (a number)
     or ``"class"`` (one drawn per class in [0.8, 3]), *taper* and
-    *duration_exponent* and *anticipation_limit* are the model fields,
+    *duration_exponent*, *anticipation_limit* and *carryover_limit* are the model fields,
     *hold_ends* True or a clamp. *context* G > 0 splits the classes into G
     random groups and draws context animemes for them.
     """
@@ -90,6 +91,8 @@ def random_model(
         model = model.replace(duration_exponent=duration_exponent)
     if anticipation_limit is not None:
         model = model.replace(anticipation_limit=anticipation_limit)
+    if carryover_limit is not None:
+        model = model.replace(carryover_limit=carryover_limit)
     if min_duration:
         model = model.replace(min_duration=min_duration)
     if plateau:

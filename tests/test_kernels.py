@@ -50,6 +50,12 @@ CASES = [
     dict(output_form="normalised", per_channel=True, asymmetric=True, offsets=True, power=1.0, taper=True,
          plateau=1.0, duration_exponent=0.0, truncation=8.0, anticipation_limit=0.1),
     dict(output_form="sum", per_channel=True, offsets=True, power=1.0, truncation=20.0),
+    # carry-over limits: alone, with the anticipation limit and a lead, on the vectorised path
+    dict(output_form="normalised", offsets=True, taper=True, carryover_limit=0.1),
+    dict(output_form="sum", asymmetric=True, anticipation_limit=0.1, carryover_limit=0.05, lead=0.02, plateau=1.0),
+    dict(output_form="normalised", per_channel=True, asymmetric=True, offsets=True, power=1.0, taper=True,
+         plateau=1.0, duration_exponent=0.0, truncation=8.0, anticipation_limit=0.1, carryover_limit=0.3,
+         silence_hold=0.3, lead_silence=True),
 ]
 
 

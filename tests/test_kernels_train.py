@@ -325,15 +325,16 @@ def test_general_dominance_gram_and_loss_match_the_reference_model(rng, taper):
     coef = rng.normal(0, 0.3, (K, M + 1, C))
     rest = rng.uniform(0, 0.2, C)
     y = rng.normal(0, 0.3, (p["times"].size, C))
-    options = dict(weight=g["weight"], offset=g["offset"], power=g["power"], taper=taper, clamp=1.5, window=0.08,
-                   lead=0.01, min_duration=0.1, duration_cap=0.3, plateau=0.2, hold=HOLD)
+    options = dict(weight=g["weight"], offset=g["offset"], power=g["power"], taper=taper, clamp=1.5,
+                   window=(0.08, 0.05), lead=0.01, min_duration=0.1, duration_cap=0.3, plateau=0.2, hold=HOLD)
     packed = (p["times"], p["frame_offsets"], p["cls"], p["mu"], p["dur"], p["dspan"], p["instance_offsets"])
     packed = (p["times"], p["frame_offsets"], p["cls"], p["mu"] - 0.01, p["dur"], p["dspan"], p["instance_offsets"])
     result = training.train_dam_loss(*packed, coef, g["before"], g["after"], rest, truncation=4.0, epsilon=1e-3,
                                      normalised=True, targets=y, **options)
     model = _model(coef, rest, g["before"], g["after"], normalised=True, truncation=4.0).replace(
         weight=g["weight"], offset=g["offset"], power=g["power"], taper=taper, hold_ends=1.5, epsilon=1e-3,
-        anticipation_limit=0.08, lead=0.01, min_duration=0.1, plateau=0.2, silence_hold=float(HOLD[0]),
+        anticipation_limit=0.08, carryover_limit=0.05, lead=0.01, min_duration=0.1, plateau=0.2,
+        silence_hold=float(HOLD[0]),
     )
     _assert_matches_reference(result.pred, model, {**p, "mu": p["mu"] - 0.01})
     gram, _ = training.train_dam_gram(*packed, g["before"], g["after"], order=M, truncation=4.0, epsilon=1e-3,
@@ -360,7 +361,8 @@ def test_general_dominance_gradients_match_finite_differences(rng, taper):
             p["times"], p["frame_offsets"], p["cls"], p["mu"] - shift, p["dur"], p["dspan"],
             p["instance_offsets"], coef, before, after, rest, truncation=truncation, epsilon=1e-3,
             normalised=True, targets=y, weight=weight, offset=offset, power=power, taper=taper, clamp=1.5,
-            window=0.08, lead=shift, min_duration=0.1, duration_cap=0.3, plateau=0.2, hold=HOLD, want_power=True,
+            window=(0.08, 0.05), lead=shift, min_duration=0.1, duration_cap=0.3, plateau=0.2, hold=HOLD,
+            want_power=True,
         )
 
     result = loss()

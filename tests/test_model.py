@@ -42,7 +42,7 @@ def test_general_dominance_fields_round_trip_and_stay_absent_when_unused(tmp_pat
     model = random_model(rng, output_form="normalised", per_channel=True, asymmetric=True, weighted=True,
                          offsets=True, power="class", taper=True, duration_exponent=0.5, hold_ends=1.5,
                          anticipation_limit=0.1, min_duration=0.04, plateau=2.0, silence_hold=0.6)
-    model = model.replace(max_speed=5.0)
+    model = model.replace(max_speed=5.0, carryover_limit=0.4)
     path = tmp_path / "general.json"
     model.save(path)
     loaded = load_model(path)
@@ -50,9 +50,9 @@ def test_general_dominance_fields_round_trip_and_stay_absent_when_unused(tmp_pat
     for name in ("offset", "power"):
         assert np.array_equal(getattr(loaded, name), getattr(model, name))
     assert (loaded.taper, loaded.duration_exponent, loaded.hold_ends, loaded.clamp) == (True, 0.5, 1.5, 1.5)
-    assert loaded.max_speed == 5.0
+    assert loaded.max_speed == 5.0 and loaded.carryover_limit == 0.4
     plain = random_model(rng)
-    absent = {"offset", "power", "taper", "duration_exponent", "hold_ends", "dominance", "anticipation_limit",
+    absent = {"offset", "power", "taper", "duration_exponent", "hold_ends", "dominance", "anticipation_limit", "carryover_limit",
               "min_duration", "plateau", "silence_hold", "max_speed"}
     assert not absent & set(plain.to_dict())  # files without them stay readable by older versions
     assert np.array_equal(plain.power_array(), np.full(plain.n_classes, 2.0)) and plain.clamp == np.inf
@@ -128,6 +128,8 @@ def _bad(tmp_path, mutate):
         (lambda d: d.update(duration_exponent=1.5), "duration_exponent"),
         (lambda d: d.update(hold_ends=-1.0), "hold_ends"),
         (lambda d: d.update(anticipation_limit=0.0), "anticipation_limit"),
+        (lambda d: d.update(carryover_limit=-0.1), "carryover_limit"),
+        (lambda d: d.update(carryover_limit=1e9), "carryover_limit"),
         (lambda d: d.update(min_duration=5.0), "min_duration"),
         (lambda d: d.update(plateau=-1.0), "plateau"),
         (lambda d: d.update(silence_hold=float("nan")), "silence_hold"),

@@ -32,6 +32,7 @@ def test_streamed_frames_equal_offline_behind_watermark(seed, form, onset_only, 
                              lead=float(rng.uniform(-0.05, 0.05)), offsets=True, power="class",
                              taper=bool(rng.integers(2)), duration_exponent=float(rng.choice([0.0, 0.5, 1.0])),
                              anticipation_limit=float(rng.choice([0.05, 0.1, 0.3])) if rng.integers(2) else None,
+                             carryover_limit=float(rng.choice([0.05, 0.3])) if rng.integers(2) else None,
                              min_duration=float(rng.choice([0.0, 0.05])), plateau=float(rng.choice([0.0, 1.0])),
                              silence_hold=float(rng.choice([0.0, 0.5])), lead_silence=bool(rng.integers(2)),
                              context=int(rng.choice([0, 3])))
@@ -360,3 +361,30 @@ def test_a_speed_limited_model_streams_its_offline_frames_and_a_reset_starts_the
     stream.push_many(events)
     later = times[times > 1.0]
     np.testing.assert_allclose(stream.frames(later), synthesize(model, events, later), atol=1e-12)
+
+
+def test_a_carry_over_limit_drops_instances_once_their_window_has_closed(rng):
+    # Each instance's influence ends carryover_limit after its phoneme: the stream keeps
+    # fewer instances and still gives exactly the offline output; once every phoneme
+    # has ended by more than the limit, the face is at rest.
+    base = random_model(rng, output_form="normalised", asymmetric=True, truncation=6.0)
+    events = random_events(rng, 60)
+    times = frame_times(events[-1].end + 0.5, 100.0)
+    kept = {}
+    for limit in (None, 0.05):
+        model = base.replace(carryover_limit=limit)
+        stream = StreamingEvaluator(model, capacity=64)
+        ahead, pushed = model.anticipation() + 0.05, 0  # each event known well before it can matter
+        frames, sizes = [], []
+        for t in times:
+            while pushed < len(events) and events[pushed].start <= t + ahead:
+                stream.push(events[pushed])
+                pushed += 1
+            frames.append(stream.frame(t))
+            sizes.append(stream.active)
+        np.testing.assert_allclose(np.array(frames), synthesize(model, events, times), atol=1e-12)
+        kept[limit] = np.mean(sizes)
+    assert kept[0.05] < kept[None]
+    limited = base.replace(carryover_limit=0.05)
+    np.testing.assert_allclose(synthesize(limited, events, np.array([events[-1].end + 0.06]))[0],
+                               limited.rest_pose, atol=1e-12)

@@ -376,3 +376,17 @@ def test_with_silence_holds_the_fixed_rest_is_the_face_settled_after_speech(rng)
         last = u.events[-1]  # the trailing silence, 0.3 s long
         settled.append(u.values[(u.times >= last.start + 0.1) & (u.times < last.end)])
     np.testing.assert_allclose(fitted.rest_pose, np.concatenate(settled).mean(axis=0), atol=1e-6)
+
+
+def test_a_fit_with_a_carry_over_limit_keeps_it_and_is_the_model_s_own_output(rng):
+    # The fit sees the window the synthesis applies: its training error is the model's.
+    true = _true_model(rng, form="normalised")
+    utterances = _utterances(rng, true, n=6)
+    fitted = _fit(utterances, true, carryover_limit=0.1, taper=True, max_rounds=3)
+    model = fitted.model
+    assert model.carryover_limit == 0.1
+    error = np.concatenate([synthesize(model, u.events, u.times) - u.values for u in utterances])
+    assert fitted.train_rmse == pytest.approx(float(np.sqrt(np.mean(error**2))), rel=1e-6)
+    u = utterances[0]  # nothing left of any phoneme once the last has ended by more than the limit
+    np.testing.assert_allclose(synthesize(model, u.events, np.array([u.events[-1].end + 0.11]))[0],
+                               model.rest_pose, atol=1e-12)

@@ -40,7 +40,7 @@ DEFAULTS = {
     "separate_spans": True, "per_channel_spans": False, "learn_lead": False,
     "learn_weights": False, "per_channel_weights": False, "hold_ends": False, "dominance": "gaussian",
     "fix_rest": False, "power": None, "learn_power": False, "offsets": None, "taper": False,
-    "duration_exponent": 1.0, "anticipation_limit": None, "min_duration": 0.0, "plateau": 0.0, "silence_hold": 0.0, "lead_silence": False, "pose_prior": 0.0,
+    "duration_exponent": 1.0, "anticipation_limit": None, "carryover_limit": None, "min_duration": 0.0, "plateau": 0.0, "silence_hold": 0.0, "lead_silence": False, "pose_prior": 0.0,
     "silence_at_rest": False,
 }
 
@@ -177,6 +177,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="fit for a live lookahead: no phoneme influences the face more than this before it starts, "
         "so streaming with this lookahead gives exactly the offline output (the fit sees what a "
         "live stream will see)",
+    )
+    parser.add_argument(
+        "--carryover-limit", type=float, metavar="SECONDS",
+        help="no phoneme influences the face more than this after it ends (faded out with a smoothstep), "
+        "so a silence longer than this shows only the silence, whatever the tails of the phonemes "
+        "before it (default: no limit)",
     )
     parser.add_argument(
         "--start", choices=("spans", "cohen-massaro"), default="spans",
@@ -342,6 +348,7 @@ def run(args: argparse.Namespace) -> int:
         taper=args.taper,
         duration_exponent=args.duration_exponent,
         anticipation_limit=args.lookahead,
+        carryover_limit=args.carryover_limit,
         min_duration=args.min_duration,
         plateau=args.plateau,
         silence_hold=args.silence_hold,

@@ -54,9 +54,10 @@ passed whole to the wrappers, unpacked in this order to the kernels):
   serves all channels; ``clamp``: the animeme's normalised time is
   clamped to [-clamp, clamp] (inf: never; 1/2 holds its end values
   outside the phoneme); ``lead`` (seconds: an instance starts at
-  ``mu + lead - dur / 2``) and ``window``, the anticipation limit (seconds;
-  inf: none): an instance counts from ``window`` seconds before its start,
-  faded in with a smoothstep; ``min_duration`` (seconds): the animeme's
+  ``mu + lead - dur / 2``) and ``window``, the anticipation and carry-over
+  limits (a pair of seconds; inf: none): an instance counts from
+  ``window[0]`` seconds before its start, faded in with a smoothstep, until
+  ``window[1]`` seconds after its end, faded out with one; ``min_duration`` (seconds): the animeme's
   normalised time is ``(t - mu) / max(dur, min_duration)``; ``duration_cap``
   and ``plateau`` (seconds): an instance longer than the cap holds its
   dominance's peak over ``min(dur - cap, plateau)`` seconds around its centre;

@@ -31,18 +31,28 @@ def _fade_weight(t, fade_start, fade_length):
 
 @njit(cache=True, inline="always")
 def _window_weight(t, mu, dur, lead, window):
-    """The anticipation window of an instance at time t: 0 until *window*
-    seconds before its start (``mu + lead - dur / 2``), a smoothstep to 1 at
-    the start; 1 everywhere when *window* is inf (no limit)."""
-    if window == math.inf:
-        return 1.0
-    open_at = mu + lead - 0.5 * dur - window
-    if t <= open_at:
-        return 0.0
-    x = (t - open_at) / window
-    if x >= 1.0:
-        return 1.0
-    return x * x * (3.0 - 2.0 * x)
+    """The windows of an instance at time t, *window* = (anticipation,
+    carry-over) limits in seconds (inf: none). Anticipation: 0 until
+    window[0] seconds before its start (``mu + lead - dur / 2``), a
+    smoothstep to 1 at the start. Carry-over: 1 until its end (``mu + lead
+    + dur / 2``), a smoothstep to 0 window[1] seconds after it."""
+    before, after = window[0], window[1]
+    w = 1.0
+    if before != math.inf:
+        open_at = mu + lead - 0.5 * dur - before
+        if t <= open_at:
+            return 0.0
+        x = (t - open_at) / before
+        if x < 1.0:
+            w = x * x * (3.0 - 2.0 * x)
+    if after != math.inf:
+        close_at = mu + lead + 0.5 * dur + after
+        if t >= close_at:
+            return 0.0
+        x = (close_at - t) / after
+        if x < 1.0:
+            w *= x * x * (3.0 - 2.0 * x)
+    return w
 
 
 @njit(cache=True, inline="always")

@@ -20,7 +20,7 @@ from ._shared import _accumulate, _fade_weight, _finish
 #: plateau, hold, rest.
 _MODEL_TYPES = (
     "float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1], "
-    "float64[::1], float64[::1], float64, float64, float64, boolean, boolean, float64, float64, float64, "
+    "float64[::1], float64[::1], float64, float64, float64, boolean, boolean, float64, float64, float64[::1], "
     "float64, float64, float64, float64[::1], float64[::1]"
 )
 _BLOCK_SIGNATURE = (

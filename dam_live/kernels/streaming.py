@@ -35,7 +35,7 @@ _ARGS_TYPES = (
     ("weight", np.float64, 2), ("offset", np.float64, 2), ("power", np.float64, 1), ("cut", np.float64, 1),
     ("scale", np.float64, 1), ("truncation", _REAL, 0), ("epsilon", _REAL, 0), ("reach", _REAL, 0),
     ("normalised", _BOOL, 0), ("shared_span", _BOOL, 0), ("clamp", _REAL, 0), ("lead", _REAL, 0),
-    ("window", _REAL, 0), ("min_duration", _REAL, 0), ("duration_cap", _REAL, 0), ("plateau", _REAL, 0),
+    ("window", np.float64, 1), ("min_duration", _REAL, 0), ("duration_cap", _REAL, 0), ("plateau", _REAL, 0),
     ("hold", np.float64, 1), ("rest", np.float64, 1),
 )  # fmt: skip
 
@@ -231,7 +231,7 @@ def warm_up() -> None:
     coef = np.zeros((1, 1, 1))
     span = np.ones((1, 1))
     model = (coef, span, span, span, np.zeros((1, 1)), np.full(1, 2.0), np.zeros(1), np.ones(1), 3.0, 1e-4,
-             1.0, False, True, np.inf, 0.0, np.inf, 0.0, 0.3, 0.0, np.zeros(1), np.zeros(1))
+             1.0, False, True, np.inf, 0.0, np.full(2, np.inf), 0.0, 0.3, 0.0, np.zeros(1), np.zeros(1))
     out = np.empty((1, 1))
     _evaluate_block(one, cls, one, one, one, one, 0.1, *model, out)
     _evaluate_streams(one, np.ones(1, np.int32), cls.reshape(1, 1), one.reshape(1, 1), one.reshape(1, 1),

@@ -123,6 +123,15 @@ def _holds(hold, K: int) -> np.ndarray:
     return hold
 
 
+def _windows(window) -> np.ndarray:
+    """The kernels' (anticipation, carry-over) limits [shape=(2,)] from a number
+    (the anticipation limit alone) or a pair; inf: no limit."""
+    pair = np.array([window, math.inf] if np.ndim(window) == 0 else window, dtype=np.float64)
+    if pair.shape != (2,) or not np.all(pair > 0) or np.any(np.isnan(pair)):
+        raise TrainingError(f"window must be seconds > 0 (or inf): a number or an (anticipation, carry-over) pair, got {window!r}")
+    return pair
+
+
 def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, span_before, span_after,
                    *, order, truncation, epsilon, normalised, targets, channel_shared, weight=None, offset=None,
                    power=None, taper=False, clamp=math.inf, window=math.inf, lead=0.0, min_duration=0.0,
@@ -136,7 +145,9 @@ def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     the animeme's normalised time (inf: none; 1/2 holds its end values), and
     *window* the anticipation limit (seconds before an instance's start,
     ``mu + lead - dur / 2``, that it first counts; inf: none; *lead* is the
-    lead already subtracted from *mu*, so the window follows the start), and
+    lead already subtracted from *mu*, so the window follows the start), or
+    a pair of it and the carry-over limit (seconds after the end, ``mu +
+    lead + dur / 2``, that it last counts), and
     *min_duration* the floor of the duration in the normalised time, and
     *plateau* the most seconds of an instance's length beyond *duration_cap*
     held at its dominance's peak, and *hold* [shape=(K,)] the seconds after
@@ -160,7 +171,7 @@ def train_dam_gram(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     rhs = np.zeros((n_params, targets.shape[1]))
     args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets,
             span_before, span_after, weight, offset, power, cut, scale, int(order), float(truncation),
-            float(epsilon), bool(normalised), float(clamp), float(lead), float(window), float(min_duration),
+            float(epsilon), bool(normalised), float(clamp), float(lead), _windows(window), float(min_duration),
             float(duration_cap), float(plateau), _holds(hold, span_before.shape[0]), targets, gram, rhs)
     if _serial(*targets.shape):
         _dam_gram_chunk(0, frame_offsets.shape[0] - 1, *args,
@@ -203,7 +214,7 @@ def train_dam_loss(times, frame_offsets, cls, mu, dur, dspan, instance_offsets, 
     grad_power = np.zeros(coef.shape[0])
     args = (times, frame_offsets, _i32(cls), mu, _f64(dur, 1), _f64(dspan, 1), instance_offsets, coef,
             span_before, span_after, weight, offset, power, cut, scale, dcut, _f64(rest, 1), float(truncation),
-            float(epsilon), bool(normalised), float(clamp), float(lead), float(window), float(min_duration),
+            float(epsilon), bool(normalised), float(clamp), float(lead), _windows(window), float(min_duration),
             float(duration_cap), float(plateau), _holds(hold, coef.shape[0]), bool(want_lead),
             bool(want_power), targets, pred,
             *grads, grad_power)

@@ -369,6 +369,7 @@ def evaluate(
         "separate_spans": dam.sigma_after is not None,
         "lead": dam.lead,
         "anticipation_limit": dam.anticipation_limit,
+        "carryover_limit": dam.carryover_limit,
         "anticipation": dam.anticipation(),
     }
     report["baselines"] = {

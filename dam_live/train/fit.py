@@ -97,6 +97,7 @@ FIT_DEFAULTS: dict[str, Any] = {
     "taper": False,
     "duration_exponent": 1.0,
     "anticipation_limit": None,
+    "carryover_limit": None,
     "min_duration": 0.0,
     "plateau": 0.0,
     "silence_hold": 0.0,
@@ -371,7 +372,8 @@ def fit_settings(model: DamModel) -> dict[str, Any]:
             order=model.order, output_form=model.output_form, truncation=model.truncation,
             duration_cap=model.duration_cap, epsilon=model.epsilon, hold_ends=model.hold_ends,
             dominance=model.dominance, taper=model.taper, duration_exponent=model.duration_exponent,
-            anticipation_limit=model.anticipation_limit, min_duration=model.min_duration, plateau=model.plateau,
+            anticipation_limit=model.anticipation_limit, carryover_limit=model.carryover_limit,
+            min_duration=model.min_duration, plateau=model.plateau,
             silence_hold=model.silence_hold, lead_silence=LEAD_SILENCE in model.classes,
         )
     for key in ("sigma_bounds", "lead_bounds", "weight_bounds", "power_bounds", "offset_bounds"):
@@ -419,10 +421,11 @@ def _check_settings(s: Mapping[str, Any]) -> None:
     hold = s["silence_hold"]
     if isinstance(hold, bool) or not isinstance(hold, (int, float)) or not (math.isfinite(hold) and 0.0 <= hold <= 10.0):
         raise bad("silence_hold", "expected seconds in [0, 10] (0: off)")
-    limit = s["anticipation_limit"]
-    if limit is not None and not (isinstance(limit, (int, float)) and not isinstance(limit, bool)
-                                  and math.isfinite(limit) and limit > 0):
-        raise bad("anticipation_limit", "expected None or seconds > 0")
+    for name in ("anticipation_limit", "carryover_limit"):
+        limit = s[name]
+        if limit is not None and not (isinstance(limit, (int, float)) and not isinstance(limit, bool)
+                                      and math.isfinite(limit) and 0 < limit <= 60):
+            raise bad(name, "expected None or seconds in (0, 60]")
     for name in ("truncation", "duration_cap", "epsilon", "sigma_init", "tolerance"):
         if not (isinstance(s[name], (int, float)) and math.isfinite(s[name]) and s[name] > 0):
             raise bad(name, "expected a finite number > 0")
@@ -484,7 +487,8 @@ class _Problem:
         self.normalised = s["output_form"] == "normalised"
         hold = s["hold_ends"]
         self.clamp = math.inf if hold is False else (0.5 if hold is True else float(hold))
-        self.window = math.inf if s["anticipation_limit"] is None else float(s["anticipation_limit"])
+        self.window = tuple(math.inf if s[name] is None else float(s[name])
+                            for name in ("anticipation_limit", "carryover_limit"))
         self.penalty = np.full(1 + self.K * (self.M + 1), float(s["ridge"]))
         self.penalty[0] = 0.0  # the rest pose is not penalised
         self.frozen = np.zeros(self.penalty.size, bool)
@@ -1017,6 +1021,8 @@ def fit_dam(
         anticipation_limit (None) : seconds before its start that a phoneme
         may first influence the face (the live lookahead the model is fitted
         for: streaming at it equals the offline output).
+        carryover_limit (None) : seconds after its end that a phoneme may
+        last influence the face (a long silence then shows only itself).
         fix_rest (False) : the rest pose is the mean recorded pose of the
         silence frames instead of a fitted intercept; with ``silence_hold``,
         of the frames of silences after speech past their hold (the face
@@ -1196,6 +1202,7 @@ def fit_dam(
         taper=bool(s["taper"]),
         duration_exponent=float(s["duration_exponent"]),
         anticipation_limit=None if s["anticipation_limit"] is None else float(s["anticipation_limit"]),
+        carryover_limit=None if s["carryover_limit"] is None else float(s["carryover_limit"]),
         min_duration=float(s["min_duration"]),
         plateau=float(s["plateau"]),
         silence_hold=float(s["silence_hold"]),
