@@ -111,9 +111,9 @@ def test_an_idle_stream_shows_the_rest_pose_which_is_the_face_settled_after_spee
 
 
 # Trailing silences as long as the data's (about 1 s) or longer. After a shorter final silence
-# (0.3-0.5 s) the last phonemes' tails keep a channel up to 0.054 away for about a second, and
-# 2-3 s after speech, where the silence's tail ends before theirs, they move one up to 0.034
-# (MODEL_CARD.md, Limitations); the mouth reaches the rest pose all the same (the next test).
+# (0.3-0.5 s) the last phonemes' tails keep a channel up to 0.09 away until their carry-over
+# window closes, 1.5 s after they end (MODEL_CARD.md, Limitations); the mouth reaches the rest
+# pose all the same (the next test).
 @pytest.mark.parametrize("lead, trail", [(0.3, 1.0), (1.0, 1.0), (3.0, 1.5), (0.5, 3.0)])
 def test_away_from_speech_the_mouth_stays_near_the_recorded_silence(recorded_silence, lead, trail):
     events, start, end = _utterance(lead, trail)
@@ -149,6 +149,10 @@ def test_after_a_short_final_silence_the_mouth_still_comes_to_rest(trail):
     times = frame_times(end + 5.0, 100.0)
     frames = synthesize(MODEL, events, times)
     assert np.abs(frames[times > end + 3.0] - MODEL.rest_pose).max() <= 1e-3  # every tail has ended
+    # exactly, once every phoneme's carry-over window has closed (the silence's too: there is nothing after it)
+    assert MODEL.carryover_limit is not None
+    closed = times > events[-1].end + MODEL.carryover_limit
+    np.testing.assert_allclose(frames[closed], np.broadcast_to(MODEL.rest_pose, frames[closed].shape), atol=1e-12)
 
 
 def test_nothing_reaches_further_back_than_the_live_lookahead(recorded_silence):

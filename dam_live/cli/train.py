@@ -194,8 +194,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--start-iterations", type=int, metavar="N",
         help="with --start cohen-massaro: stop the Cohen-Massaro start's searches (the shared stage and each "
         "channel's) after N L-BFGS-B iterations instead of fitting it to convergence (up to 100 and 500, "
-        "minutes): the joint search refines it anyway. The default model's start converges: stopped at 30 "
-        "it trained in 78 s instead of 3.5 minutes but failed an edge test (MODEL_CARD.md) (default: converge)",
+        "minutes): the joint search refines it anyway. The default model's start stops at 30 (with "
+        "--start-tolerance 1e-4 and --carryover-limit 1.5, which keeps the face settling after speech; "
+        "MODEL_CARD.md) (default: converge)",
     )
     parser.add_argument(
         "--start-tolerance", type=float, metavar="FRACTION",
