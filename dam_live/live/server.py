@@ -173,7 +173,7 @@ class LiveServer:
             raise ConfigError(f"prepare_ahead needs a clock with block_until (MonotonicClock), not {type(self.clock).__name__}")
         self.prepare_ahead = can_block if prepare_ahead is None else bool(prepare_ahead)
         #: Seconds before its due time that the next tick is prepared (0: when due).
-        self.ahead = PREPARE_SLACK + 0.001 if self.prepare_ahead else 0.0
+        self.ahead = min(0.5 / runner.fps, PREPARE_SLACK + 0.001) if self.prepare_ahead else 0.0
         self._prepare_seconds: deque = deque(maxlen=PREPARE_WINDOW)
         self._holding = False  # a prepared tick waits for its due time
         self.ws = ws
