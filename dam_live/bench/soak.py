@@ -6,7 +6,12 @@ it) runs *streams* 60 fps streams with VMC and WebSocket output on loopback
 for *seconds* of wall time; the VMC datagrams go to a UDP sink and the
 frames to a WebSocket client, in a child process (the peers of
 :mod:`dam_live.bench.live`). Every stream speaks without a pause: one
-utterance after another, each stream its own client.
+utterance after another, each stream its own client. Each stream's next
+utterance is queued between 0.2 and 1 s before it starts, at a time of its
+own (spread over the streams), so that the feeding, which runs in the
+server's tick callback, does not queue every stream's utterance in one tick
+(at 200 streams that held a tick back long enough to skip about one a
+second).
 
 Per interval (default a minute) it reports the frames per second the
 server delivered, the ticks it skipped or sent late, its thread's CPU
@@ -104,6 +109,9 @@ def run_soak(
     span = events[-1].end + 0.1
     names = [f"s{i}" for i in range(streams)]
     sample_every = max(1, int(round(fps / 10)))  # JawOpen ten times a second
+    # When each stream queues its next utterance, seconds before it starts:
+    # spread from 1 s to 0.2 s (well above the lookahead) over the streams.
+    ahead = 1.0 - 0.8 * np.arange(streams) / streams
     state: dict[str, Any] = {
         "loops": np.zeros(streams, np.int64),
         "opened": np.zeros(streams, bool),  # the current utterance opened the jaw
@@ -132,7 +140,7 @@ def run_soak(
         if current >= 0 and state["ticks"] % sample_every == 0:
             jaw = np.fromiter((f.weights[jaw_column] for f in result.frames), float, count=streams)
             state["opened"] |= jaw > rest_jaw + _OPEN_JAW
-        due = np.flatnonzero(state["loops"] * span < elapsed + 1.0)  # queue each utterance a second ahead
+        due = np.flatnonzero(state["loops"] * span < elapsed + ahead)  # queue each utterance ahead of its start
         for i in due.tolist():
             offset = int(state["loops"][i]) * span
             batch = tuple(type(e)(e.phoneme, e.start + offset, e.end + offset) for e in events)
