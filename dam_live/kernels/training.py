@@ -127,7 +127,7 @@ def _windows(window) -> np.ndarray:
     """The kernels' (anticipation, carry-over) limits [shape=(2,)] from a number
     (the anticipation limit alone) or a pair; inf: no limit."""
     pair = np.array([window, math.inf] if np.ndim(window) == 0 else window, dtype=np.float64)
-    if pair.shape != (2,) or not np.all(pair > 0) or np.any(np.isnan(pair)):
+    if pair.shape != (2,) or not np.all(pair > 0):  # NaN fails the test too
         raise TrainingError(f"window must be seconds > 0 (or inf): a number or an (anticipation, carry-over) pair, got {window!r}")
     return pair
 
