@@ -23,3 +23,8 @@ def test_tiny_benchmark_reports_every_figure():
     streams = results["streams"]
     assert streams["trials"] and {t["streams"] for t in streams["trials"]} <= {1, 2}
     assert all(t["ws_messages_received"] > 0 and t["vmc_datagrams_received"] > 0 for t in streams["trials"])
+    # where a tick's CPU goes, per trial and per stream
+    assert all(set(t["stage_cpu_ms"]) == {"evaluate", "encode", "send"} for t in streams["trials"])
+    assert all(v >= 0 for t in streams["trials"] for v in t["stage_cpu_ms"].values())
+    assert set(streams["per_stream_stage_us"]) == {"evaluate", "encode", "send"}
+    assert results["summary"]["per_stream_stage_us"] == streams["per_stream_stage_us"]

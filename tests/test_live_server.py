@@ -615,6 +615,31 @@ def test_without_prepare_ahead_a_tick_is_computed_when_it_is_due(model):
     np.testing.assert_allclose(log["stepped"], log["due"], atol=1e-9)
 
 
+@pytest.mark.parametrize("prepare_ahead", [True, False])
+def test_each_tick_records_the_cpu_time_of_its_stages(model, prepare_ahead):
+    clock = SteppingClock(10.0)
+    server, log = _recorded_server(model, clock, prepare_ahead=prepare_ahead)
+    step = server.runner.step
+
+    def busy_step(now):  # a model that costs 2 ms of CPU a tick
+        result = step(now)
+        if result is not None:
+            began = time.thread_time()
+            while time.thread_time() - began < 0.002:
+                pass
+        return result
+
+    server.runner.step = busy_step
+    asyncio.run(server.run(duration=10 / FPS))
+    stages = np.array(server.stage_cpu_seconds)
+    assert len(stages) == len(log["due"]) >= 9 and stages.shape[1] == 3
+    assert np.all(stages >= 0)
+    assert np.all(stages[:, 0] >= 0.002)  # the step's CPU is the step's ...
+    assert np.all(stages[:, 1:].sum(axis=1) < stages[:, 0])  # ... not the encoding's or the sending's
+    # the stages are within the tick's own CPU time
+    assert np.all(stages.sum(axis=1) <= np.array(server.tick_cpu_seconds) + 1e-6)
+
+
 def test_prepare_ahead_is_off_on_a_clock_that_cannot_block_and_refused_there(model):
     runner = LiveRunner([StreamSpec("main", model, outputs=[CollectingOutput()])], t0=0.0)
     assert LiveServer(runner).prepare_ahead  # the real clock

@@ -122,7 +122,7 @@ def test_stability_delays_commits(decoder, utterance):
 
 def test_bad_audio_is_refused_not_decoded(decoder):
     recognizer = PhoneRecognizer(decoder=decoder)
-    assert recognizer.feed(np.zeros(1600)) == [] or True  # silence decodes to silence or nothing
+    assert all(e.phoneme == SILENCE for e in recognizer.feed(np.zeros(1600)))  # silence, or nothing yet
     with pytest.raises(AudioError, match="NaN"):
         recognizer.feed(np.array([0.0, np.nan]))
     recognizer.feed(np.ones(800))  # clipping is counted, not refused
@@ -134,6 +134,21 @@ def test_bad_audio_is_refused_not_decoded(decoder):
         recognize_samples(np.zeros(0), 16000, decoder=decoder)
     with pytest.raises(AudioError, match="stability"):
         PhoneRecognizer(stability=-1, decoder=decoder)
+
+
+def test_the_insertion_penalty_reaches_the_decoder_and_is_checked(utterance):
+    pytest.importorskip("pocketsphinx")
+    samples, rate, _ = utterance
+
+    def speech_phones(penalty):
+        events = recognize_samples(samples, rate, decoder=make_phone_decoder(insertion_penalty=penalty))
+        return sum(e.phoneme != SILENCE for e in events)
+
+    # a heavier penalty (a smaller probability per phone): fewer phones
+    assert speech_phones(1e-12) < speech_phones(1e-4) < speech_phones(1.0)
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(AudioError, match="insertion_penalty"):
+            make_phone_decoder(insertion_penalty=bad)
 
 
 def test_silence_and_noise_give_no_speech_phones(decoder, rng):

@@ -39,7 +39,13 @@ streams
     ``per_stream_ms`` is the slope of median tick CPU work over the stream count
     (least squares over the trials), and ``estimated_streams_at_half_cpu``
     the count whose median work is half a period: an estimate that the
-    machine's noise does not move much. Each stream is fed as its own
+    machine's noise does not move much. ``per_stream_stage_us`` splits that
+    slope by stage (the same fit over each stage's median CPU time,
+    :attr:`LiveServer.stage_cpu_seconds
+    <dam_live.live.server.LiveServer.stage_cpu_seconds>`): ``evaluate``
+    (the DAM kernel, speed limit, retarget), ``encode`` (VMC and JSON
+    codecs), ``send`` (UDP sends, WebSocket writes); the feeding of
+    phonemes is the rest. Each stream is fed as its own
     client (its own phoneme rate limit). The peers of this part (a UDP sink
     for the VMC datagrams and a WebSocket client) run in a child process: in
     the server's process every loopback datagram would wake a receiving
@@ -92,6 +98,10 @@ _SKIP_FRACTION = 0.02
 #: A trial sustains its count when the server's thread is busy at most this
 #: fraction of the time (and a tick's CPU work p95 fits in a frame).
 _MAX_UTILISATION = 0.9
+
+#: The stages of a tick, in LiveServer.stage_cpu_seconds order: the model
+#: (evaluate, speed limit, retarget), the codecs, the transports.
+_STAGES = ("evaluate", "encode", "send")
 
 _TEXT = (
     "The quick brown fox jumps over the lazy dog while five boxing wizards jump quickly, "
@@ -481,12 +491,14 @@ def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: flo
             state["cpu"] = (_read_cpu(cpu_clock), time.perf_counter())
             server.server.tick_seconds.clear()
             server.server.tick_cpu_seconds.clear()
+            server.server.stage_cpu_seconds.clear()
 
         received, datagrams = peers.measure(server.port, seconds, begin)
         after = server.runner.clock.stats()
         cpu_end, wall_end = _read_cpu(cpu_clock), time.perf_counter()
         tick_times.extend(list(server.server.tick_seconds))
         cpu_ticks.extend(list(server.server.tick_cpu_seconds))
+        stages = np.asarray(list(server.server.stage_cpu_seconds), dtype=np.float64).reshape(-1, len(_STAGES))
         state["clock"] = {k: after[k] - state["before"][k] for k in ("ticks", "skipped", "late")}
         runner = server.runner
     clock = state["clock"]
@@ -510,6 +522,9 @@ def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: flo
         "work_p95_ms": work_p95,
         "cpu_ms": _percentiles(cpu_ticks),
         "cpu_p95_ms": cpu_p95,
+        # Median CPU milliseconds of a tick's stages (LiveServer.stage_cpu_seconds).
+        "stage_cpu_ms": {name: float(np.median(stages[:, k]) * 1e3) if len(stages) else math.nan
+                         for k, name in enumerate(_STAGES)},
         "server_thread_cpu_utilisation": utilisation,
         "events": runner.counters.get("events", 0),
         # One core's worth: a tick's CPU work fits in its frame and the
@@ -624,6 +639,12 @@ def _search(*, seconds: float, fps: float, lookahead: float, max_streams: int, p
         fit = {"per_stream_ms": float(slope), "fixed_ms": float(intercept)}
         if slope > 0:
             fit["estimated_streams_at_half_cpu"] = float((0.5e3 / fps - intercept) / slope)
+        stage_medians = np.array([[t["stage_cpu_ms"][name] for name in _STAGES] for t in trials])
+        if np.all(np.isfinite(stage_medians)):
+            # The same slope per stage: where a stream's microseconds go.
+            fit["per_stream_stage_us"] = {
+                name: float(np.polyfit(counts, stage_medians[:, k], 1)[0] * 1e3) for k, name in enumerate(_STAGES)
+            }
     return {
         **fit,
         "max_sustained_streams": good,
@@ -703,6 +724,7 @@ def _summary(results: dict) -> dict:
         "streams_limit_reached": streams["limit_reached"],
         "estimated_streams_at_half_cpu": streams.get("estimated_streams_at_half_cpu"),
         "per_stream_us": None if "per_stream_ms" not in streams else streams["per_stream_ms"] * 1e3,
+        "per_stream_stage_us": streams.get("per_stream_stage_us"),
     }
 
 

@@ -202,6 +202,10 @@ class LiveServer:
         #: Seconds from each of the latest ticks being due to its payloads
         #: handed to the transports (UDP datagrams sent; WebSocket messages queued).
         self.wire_seconds: deque = deque(maxlen=4096)
+        #: CPU seconds of each of the latest ticks' stages, as (step, emit,
+        #: deliver): the model (evaluate, speed limit, retarget), the codecs,
+        #: the transports (UDP sends, WebSocket writes). Where a tick's work goes.
+        self.stage_cpu_seconds: deque = deque(maxlen=4096)
 
     # -- inbound ------------------------------------------------------------------
     def handle(self, data: str | bytes | Message, client: Any = "local", stream: str | None = None) -> list[str]:
@@ -228,11 +232,16 @@ class LiveServer:
         """Step the runner at *now* (default: the clock's) and deliver the
         tick's payloads; None if no tick was due."""
         runner = self.runner
+        cpu_started = time.thread_time()
         result = runner.step(self.clock.now() if now is None else now)
         if result is None:
             return None
+        stepped = time.thread_time()
         self._use_formats()
-        self.deliver(runner.emit(result))
+        pairs = runner.emit(result)
+        emitted = time.thread_time()
+        self.deliver(pairs)
+        self.stage_cpu_seconds.append((stepped - cpu_started, emitted - stepped, time.thread_time() - emitted))
         return result
 
     def _use_formats(self) -> None:
@@ -250,12 +259,14 @@ class LiveServer:
         due = runner.next_due()
         if now < due - self.ahead:
             return None, 0.0
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.thread_time()
         result = runner.step(max(now, due))
         if result is None:
             return None, 0.0
+        stepped = time.thread_time()
         self._use_formats()
         pairs = runner.emit(result)
+        emitted = time.thread_time()
         self._prepare_seconds.append(time.perf_counter() - started)
         self.ahead = min(0.5 / runner.fps, PREPARE_SLACK + PREPARE_FACTOR * max(self._prepare_seconds))
         waited = 0.0
@@ -272,8 +283,10 @@ class LiveServer:
             finally:
                 self._holding = False
             waited = time.perf_counter() - began
+        delivering = time.thread_time()
         self.deliver(pairs)
         self.wire_seconds.append(max(0.0, self.clock.now() - due))
+        self.stage_cpu_seconds.append((stepped - cpu_started, emitted - stepped, time.thread_time() - delivering))
         return result, waited
 
     def deliver(self, pairs: Iterable[tuple[Any, Any]]) -> None:

@@ -53,9 +53,18 @@ _FRAME_RATE = 100
 #: weaker weight gives more, shorter phones; chosen on the GRID validation
 #: utterances, see the model card).
 DEFAULT_LANGUAGE_WEIGHT = 2.0
+#: Phone insertion penalty, as a probability (pocketsphinx's ``-wip``, which
+#: its allphone search charges per phone; its default 0.65 barely charges):
+#: a smaller one gives fewer, longer phones.
+DEFAULT_INSERTION_PENALTY = 0.65
 
 
-def make_phone_decoder(*, language_weight: float = DEFAULT_LANGUAGE_WEIGHT, model_dir: str | os.PathLike | None = None):
+def make_phone_decoder(
+    *,
+    language_weight: float = DEFAULT_LANGUAGE_WEIGHT,
+    insertion_penalty: float = DEFAULT_INSERTION_PENALTY,
+    model_dir: str | os.PathLike | None = None,
+):
     """A pocketsphinx Decoder in allphone mode (raises AudioError if it cannot start)."""
     try:
         from pocketsphinx import Decoder, get_model_path
@@ -68,9 +77,12 @@ def make_phone_decoder(*, language_weight: float = DEFAULT_LANGUAGE_WEIGHT, mode
     phone_lm = root / "en-us-phone.lm.bin"
     if not (language_weight > 0):
         raise AudioError(f"language_weight must be positive, got {language_weight!r}")
+    if not (0 < insertion_penalty <= 1):
+        raise AudioError(f"insertion_penalty must be a probability in (0, 1], got {insertion_penalty!r}")
     try:
         return Decoder(
-            hmm=str(hmm), allphone=str(phone_lm), lw=float(language_weight), beam=1e-20, pbeam=1e-20,
+            hmm=str(hmm), allphone=str(phone_lm), lw=float(language_weight),
+            wip=float(insertion_penalty), beam=1e-20, pbeam=1e-20,
             dither=False, loglevel="FATAL",
         )  # fmt: skip
     except (RuntimeError, ValueError) as error:
