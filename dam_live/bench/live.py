@@ -99,6 +99,9 @@ _SKIP_FRACTION = 0.02
 #: fraction of the time (and a tick's CPU work p95 fits in a frame).
 _MAX_UTILISATION = 0.9
 
+#: Seconds over which the streams of a capacity trial start speaking.
+_START_SPREAD = 0.5
+
 #: The stages of a tick, in LiveServer.stage_cpu_seconds order: the model
 #: (evaluate, speed limit, retarget), the codecs, the transports.
 _STAGES = ("evaluate", "encode", "send")
@@ -471,8 +474,10 @@ def _streams_trial(n_streams: int, *, seconds: float, fps: float, lookahead: flo
         if "start" not in state:
             state["start"] = t + 0.05
             for i, name in enumerate(names):
-                runner.handle_message(UtteranceMessage(name, state["start"] + 0.01 * i), now=runner.t0 + t,
-                                      client=name)
+                # Starts spread over half a second (not all on one frame), so every
+                # stream speaks all through the trial, however many there are.
+                runner.handle_message(UtteranceMessage(name, state["start"] + _START_SPREAD * (i % 50) / 50),
+                                      now=runner.t0 + t, client=name)
         for i, name in enumerate(names):
             queued_until = state["loops"][i] * span
             if t - state["start"] + 1.0 > queued_until:
