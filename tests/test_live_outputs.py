@@ -139,6 +139,22 @@ def test_vmc_send_group_equals_the_per_stream_send(rng, bundled):
         VmcOutput.send_group([(outputs[2], 0, "zzz")], np.zeros(1), 0, values[:1])
 
 
+def test_vmc_send_group_plans_once_and_again_after_a_bind(rng):
+    output = VmcOutput(port=9)
+    output.bind("a", ARKIT_NAMES)
+    output.bind("b", ARKIT_NAMES)
+    entries = [(output, 0, "a"), (output, 1, "b")]
+    values = rng.random((2, len(ARKIT_NAMES)))
+    first = VmcOutput.send_group(entries, np.zeros(2), 0, values)
+    assert VmcOutput.send_group(entries, np.zeros(2), 0, values) == first  # the cached plan
+    output.bind("b", tuple(reversed(ARKIT_NAMES)))  # other names for b: the plan is made again
+    pairs = VmcOutput.send_group(entries, np.zeros(2), 0, values)
+    assert pairs[0] == first[0]
+    assert pairs[1][1] == output.send("b", 0.0, 0, values[1]) != first[1][1]
+    # another list with the same streams gets its own (equal) plan
+    assert VmcOutput.send_group(list(entries), np.zeros(2), 0, values) == pairs
+
+
 def test_vrchat_and_livelink_payloads(rng):
     names = ("JawOpen", "LipFunnel")
     vrchat = VRChatOutput(port=9000, prefix="")

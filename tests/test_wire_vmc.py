@@ -221,3 +221,19 @@ def test_values_at_the_float32_limit_and_lists():
     assert encoder.encode([0.25, 1]) == reference_frame(["A", "B"], [0.25, 1.0])
     with pytest.raises(ProtocolError):
         encoder.encode(np.zeros((1, 2)))
+
+
+@pytest.mark.parametrize(
+    "bundled, max_datagram", [(True, 65507), (True, 1472), (True, 300), (False, 1472)]
+)
+def test_encode_block_equals_encode_frame_by_frame(rng, bundled, max_datagram):
+    # one bundle a frame, bundles split to fit a LAN datagram or a tiny one, one message a datagram
+    encoder = VmcBlendEncoder(ARKIT_NAMES, bundled=bundled, max_datagram=max_datagram)
+    for count in (1, 3, 7, 3):  # the block buffer is remade when the count changes, reused when not
+        values = rng.uniform(-1, 2, (count, len(ARKIT_NAMES)))
+        block = encoder.encode_block(values)
+        assert block == [encoder.encode(row) for row in values]
+        assert all(len(frame) == encoder.datagram_count for frame in block)
+    values[1, 4] = np.nan
+    with pytest.raises(ProtocolError):  # the bad frame is refused as encode refuses it
+        encoder.encode_block(values)

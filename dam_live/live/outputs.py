@@ -84,6 +84,9 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+#: Most plans :meth:`VmcOutput.send_group` keeps (one per group of streams).
+_MAX_PLANS = 64
+
 
 # -- payloads ------------------------------------------------------------------
 class Datagrams(NamedTuple):
@@ -259,9 +262,17 @@ class VmcOutput(UdpOutput):
         self.bundled, self.target, self.max_datagram = bundled, target, max_datagram
         self._encoders: dict[str, VmcBlendEncoder] = {}
 
+    #: Bumped by every bind, so a cached plan of :meth:`send_group` is never stale.
+    _binds = 0
+    #: :meth:`send_group`'s plans, id(entries) -> (entries, binds, plan): the
+    #: runner passes the same entries lists every tick, and grouping them by
+    #: rig is per-stream work. Holding each list keeps its id from being reused.
+    _plans: dict[int, tuple] = {}
+
     def bind(self, stream: str, names: Sequence[str]) -> None:
         self._encoders[stream] = VmcBlendEncoder(names, bundled=self.bundled, max_datagram=self.max_datagram)
         self._bound(stream)
+        VmcOutput._binds += 1
 
     def send(self, stream: str, t: float, seq: int, values: np.ndarray) -> Datagrams:
         return Datagrams(stream, self._encoders[stream].encode(values))
@@ -274,14 +285,21 @@ class VmcOutput(UdpOutput):
         encode (:meth:`~dam_live.wire.vmc.VmcBlendEncoder.encode_block`) per
         rig and mode, then each stream's datagrams as its own payload.
         Raises (bad values) before returning anything."""
-        encoders = [output._encoders[stream] for output, _, stream in entries]
-        plans: dict[tuple, list[int]] = {}
-        for k, encoder in enumerate(encoders):
-            plans.setdefault((encoder.names, encoder.bundled, encoder.max_datagram), []).append(k)
+        cached = VmcOutput._plans.get(id(entries))
+        if cached is not None and cached[0] is entries and cached[1] == VmcOutput._binds:
+            plans = cached[2]
+        else:
+            plans = {}
+            for k, (output, _, stream) in enumerate(entries):
+                encoder = output._encoders[stream]
+                plans.setdefault((encoder.names, encoder.bundled, encoder.max_datagram), []).append(k)
+            if len(VmcOutput._plans) >= _MAX_PLANS:  # runners come and go (tests, reloads)
+                VmcOutput._plans.clear()
+            VmcOutput._plans[id(entries)] = (entries, VmcOutput._binds, plans)
         pairs: list[tuple[Any, Datagrams]] = []
         append = pairs.append
         for (names, bundled, max_datagram), rows in plans.items():
-            block = values if len(rows) == len(encoders) else values[rows]
+            block = values if len(rows) == len(entries) else values[rows]
             frames = shared_encoder(names, bundled=bundled, max_datagram=max_datagram).encode_block(block)
             for k, datagrams in zip(rows, frames):
                 output, _, stream = entries[k]

@@ -281,6 +281,9 @@ class VmcBlendEncoder:
                 self._block_rows = count
             self._block_view[:, self._slots] = array
             memory, size, bounds = self._block_memory, len(self._buffer), self._bounds
+            if len(bounds) == 1:  # one bundle a frame (the usual case): no inner loop
+                begin, end = bounds[0]
+                return [[bytes(memory[r : r + end - begin])] for r in range(begin, count * size, size)]
             return [[bytes(memory[r + begin : r + end]) for begin, end in bounds] for r in range(0, count * size, size)]
 
 
