@@ -4,6 +4,8 @@ real transports, and the whole server against real peers on loopback."""
 from __future__ import annotations
 
 import asyncio
+import subprocess
+import sys
 import io
 import json
 import time
@@ -657,3 +659,21 @@ def test_on_the_real_clock_no_frame_leaves_before_it_is_due(model):
     assert log["due"]
     assert all(d >= due for d, due in zip(log["delivered"], log["due"]))
     assert all(s <= d for s, d in zip(log["stepped"], log["delivered"]))
+
+
+def test_freeze_heap_collects_the_garbage_then_freezes_the_rest():
+    # In a child process: freezing is for the whole process.
+    code = """
+import gc, weakref
+from dam_live.live.server import freeze_heap
+gc.disable()  # no automatic collection before the call
+class Node: pass
+garbage = Node(); garbage.me = garbage; dead = weakref.ref(garbage); del garbage  # a cycle: only gc frees it
+kept = [Node() for _ in range(1000)]
+assert dead() is not None
+freeze_heap()
+assert dead() is None, "garbage made before the call was frozen instead of freed"
+assert gc.get_freeze_count() >= len(kept)
+assert all(not any(o is k for o in gc.get_objects()) for k in kept[:3])  # out of the collector's reach
+"""
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

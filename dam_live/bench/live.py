@@ -155,13 +155,14 @@ class _ServerThread:
             self.ready.set()
 
     async def _serve(self) -> None:
-        from ..live.server import build_server  # heavy (numba): not in the peer process
+        from ..live.server import build_server, freeze_heap  # heavy (numba): not in the peer process
 
         self.clock = MonotonicClock()
         self.loop = asyncio.get_running_loop()
         self.server = build_server(self._config, clock=self.clock, on_tick=self._on_tick)
         self.runner = self.server.runner
         await self.server.start()
+        freeze_heap()  # as dam-live serve does
         self.port = self.server.ws.port
         self.ready.set()
         try:

@@ -121,7 +121,7 @@ async def _listen(args: argparse.Namespace, config) -> int:
     from ..live.clock import MonotonicClock
     from ..live.listener import DeviceAudio, FileAudio, Listener, StdinAudio
     from ..live.outputs import ConsoleOutput
-    from ..live.server import build_server
+    from ..live.server import build_server, freeze_heap
     from ..sources.pcm import read_audio
 
     clock = MonotonicClock()
@@ -146,6 +146,7 @@ async def _listen(args: argparse.Namespace, config) -> int:
             loop.add_signal_handler(sig, listener.stop)
         except (NotImplementedError, RuntimeError):
             pass
+    freeze_heap()  # full garbage collections then skip what start-up made (no frame-long pauses)
     await listener.run(server, seconds=args.seconds)
     stats = listener.stats()
     line = f"{stats['audio_seconds']:.2f} s of audio"

@@ -175,12 +175,13 @@ async def _start(server: Any, *, stop: Callable[[], None], drain: Callable[[], N
 async def _serve(args: argparse.Namespace, config: ServeConfig) -> int:
     from ..live.clock import MonotonicClock
     from ..live.inputs import OscInSource
-    from ..live.server import build_server
+    from ..live.server import build_server, freeze_heap
 
     server = build_server(config, clock=MonotonicClock(), stdin=args.stdin)
     if server.ws is not None:
         server.ws.instance = args.instance if args.instance else socket.gethostname()
     await _start(server, stop=server.stop, drain=lambda: server.drain(args.drain_timeout))
+    freeze_heap()  # full garbage collections then skip what start-up made (no frame-long pauses)
     runner = server.runner
     parts = []
     if server.ws is not None:

@@ -37,6 +37,7 @@ transports' counters appear, per output, in the runner's ``stats()``.
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import math
 import os
@@ -73,7 +74,22 @@ from .udp import UdpSender
 from .vts import TokenStore, VtsClient
 from .websocket import FrameServer
 
-__all__ = ["LiveServer", "build_server", "build_stream_specs", "build_output", "make_frame_server"]
+__all__ = ["LiveServer", "build_server", "build_stream_specs", "build_output", "make_frame_server", "freeze_heap"]
+
+def freeze_heap() -> None:
+    """Put every object made so far out of the garbage collector's reach
+    (``gc.collect()`` then ``gc.freeze()``), for a process that is about to
+    serve for a long time: the modules, numba's compiled code, the models
+    and the server's own structures are never garbage, and a full
+    collection walked them all each time (tens of milliseconds without a
+    frame, every few seconds under load). The commands that run a server
+    (``serve``, its workers, ``listen``) call it once the server has
+    started; a program that embeds a server may, since objects frozen here
+    are never freed even if they become garbage later.
+    """
+    gc.collect()
+    gc.freeze()
+
 
 #: Seconds before a tick is due from which inbound WebSocket messages wait for it.
 TICK_MARGIN = 0.002

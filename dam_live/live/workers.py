@@ -420,7 +420,7 @@ async def _worker(job: WorkerJob, control: socket.socket) -> int:
     import json
 
     from .clock import MonotonicClock
-    from .server import build_server
+    from .server import build_server, freeze_heap
 
     server = build_server(job.config, clock=MonotonicClock())
     server.ws.instance = job.instance
@@ -455,6 +455,7 @@ async def _worker(job: WorkerJob, control: socket.socket) -> int:
             loop.remove_reader(control)
             server.stop()
 
+    freeze_heap()  # as serve does: full garbage collections skip what start-up made
     control.sendall(b"ready")
     control.setblocking(False)
     loop.add_reader(control, on_control)
