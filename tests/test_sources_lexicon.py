@@ -71,7 +71,7 @@ def test_the_dictionary_is_cmudicts_in_a_form_the_garbage_collector_does_not_wal
     assert len(ours) == len(theirs) and all(ours[word] == theirs[word] for word in theirs)
     assert ours["read"] == theirs["read"] and len(ours["read"]) == 2  # every pronunciation, in order
     assert "map" in ours and "zzzqx" not in ours and ours.get("zzzqx") is None
-    # 400,000 lists that every full collection walked (a pause of up to 150 ms in a busy server)
+    # 260,000 lists that every full collection walked (pauses of 100-170 ms in a busy server)
     assert not gc.is_tracked(ours._entries)
 
 

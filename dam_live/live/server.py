@@ -76,6 +76,7 @@ from .websocket import FrameServer
 
 __all__ = ["LiveServer", "build_server", "build_stream_specs", "build_output", "make_frame_server", "freeze_heap"]
 
+
 def freeze_heap() -> None:
     """Put every object made so far out of the garbage collector's reach
     (``gc.collect()`` then ``gc.freeze()``), for a process that is about to
