@@ -245,6 +245,24 @@ def test_json_frame_encoder_block_of_many_streams_is_exact(rng):
         )
 
 
+@pytest.mark.parametrize("outside", [False, True])
+def test_json_frame_encoder_many_streams_text_is_exact_on_both_paths(rng, outside):
+    # Many values: the text kernel writes the message (one weight outside the
+    # table of texts: joined in Python instead); both exactly the json module's.
+    names = ['quote"d', "back\\slash", "あ", "tab\t", "a", "a"] + [f"c{i}" for i in range(40)]
+    streams = [(name, names) for name in ["main", 'we"ird', "ストリーム"] + [f"s{i}" for i in range(7)]]
+    encoder = JsonFrameEncoder(streams)
+    assert (encoder._template is not None) and len(names) * len(streams) >= 256
+    block = rng.uniform(-2, 2, (len(streams), len(names)))
+    block[0, :3] = [-0.0, -0.00004, 1.99996]  # -0.0, a rounded -0.0, the table's last text
+    if outside:
+        block[4, 7] = 7.5
+    times = 2.0 - rng.integers(0, 3, len(streams)) * 0.04 + 1e-7
+    text = encoder.encode(block.ravel(), times=times, seq=12345)
+    parts = [reference_json_frame(n, row, stream=name, t=t, seq=12345) for (name, n), row, t in zip(streams, block, times)]
+    assert text == '{"type":"frames","seq":12345,"frames":[%s]}' % ",".join(parts)
+
+
 @pytest.mark.filterwarnings("ignore:overflow encountered")
 def test_json_frame_encoder_errors():
     encoder = JsonFrameEncoder([("a", ["x", "y"])])

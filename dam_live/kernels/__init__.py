@@ -13,6 +13,9 @@ Modules (private ones start with an underscore; numba code only there)::
     kernels/_streaming.py the evaluation kernels: explicit signatures, cache=True
     kernels/_training.py  the DAM training kernels: compiled lazily, cache=True
     kernels/_baselines.py the Cohen-Massaro and MMM training kernels (likewise)
+    kernels/text.py       TextTemplate: a message's text filled in by a kernel
+                          (the WebSocket frames of many streams)
+    kernels/_text.py      its kernel: explicit signature, cache=True
     kernels/_shared.py    the @njit(inline="always") helpers both inline
 
 Two conventions, kept apart:

@@ -59,7 +59,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..errors import ProtocolError
+from ..errors import DamLiveError, ProtocolError
 from .osc import as_float32, check_finite
 
 __all__ = [
@@ -196,6 +196,20 @@ def _value_table(decimals: int) -> np.ndarray:
     return np.array([float.__repr__(x) for x in (ks / factor + 0.0).tolist()], dtype=object)
 
 
+@lru_cache(maxsize=8)
+def _text_table(decimals: int):
+    """:func:`_value_table` as the text kernel reads it."""
+    from ..kernels.text import TextTable  # numba: imported when a many-stream encoder is made
+
+    return TextTable(_value_table(decimals).tolist())
+
+
+#: A frames message of at least this many values is filled in by the text
+#: kernel (:mod:`dam_live.kernels.text`); fewer are joined in Python, which
+#: is as fast for them and needs no numba.
+_KERNEL_VALUES = 256
+
+
 class JsonFrameEncoder:
     """JSON frame messages for a fixed list of streams and channel names.
 
@@ -247,7 +261,7 @@ class JsonFrameEncoder:
         self.offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.intp)
         self.size = int(self.offsets[-1])
         self._table = _value_table(self.decimals) if self.decimals in _TABLE_STEPS else None
-        self._steps = _TABLE_STEPS.get(self.decimals, 0)
+        self._steps_limit = _TABLE_STEPS.get(self.decimals, 0)
         # The text alternates constant pieces and slots: (kind, index) with
         # kind 0 = seq, 1 = time of stream index, 2 = flat value index.
         consts: list[str] = []
@@ -299,6 +313,14 @@ class JsonFrameEncoder:
         take_array = np.array(take, dtype=np.intp)
         identity = take_array.size == self.size and np.array_equal(take_array, np.arange(self.size))
         self._take = None if identity else take_array
+        self._template = None
+        if self._table is not None and len(take) >= _KERNEL_VALUES:
+            from ..kernels.text import TextTemplate
+
+            try:
+                self._template = TextTemplate(consts, slots, _text_table(self.decimals))
+            except DamLiveError:  # a name UTF-8 cannot hold (a lone surrogate): joined in Python
+                self._template = None
 
     def encode(self, values: np.ndarray | Sequence[float], *, times: Sequence[float] | np.ndarray, seq: int) -> str:
         """The message for one tick.
@@ -330,6 +352,10 @@ class JsonFrameEncoder:
             raise ProtocolError(f"{len(self.streams)} frame times expected, got {times!r}")
         if self._take is not None:
             array = array[self._take]
+        if self._template is not None:
+            rows = self._table_rows(array)
+            if rows is not None:  # every weight within the table: the kernel writes the text
+                return self._template.fill(rows, self._time_texts(time_list), str(int(seq)))
         texts = self._value_texts(array)
         parts = self._parts.copy()  # the encoder stays reentrant
         if self._single:
@@ -344,9 +370,9 @@ class JsonFrameEncoder:
             parts[1::2] = fill.tolist()
         return "".join(parts)
 
-    def _value_texts(self, array: np.ndarray) -> np.ndarray | list[str]:
-        if array.size == 0:
-            return []
+    def _steps(self, array: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """k = the rounded weight times 10**decimals, and its least and greatest
+        (raises for a weight that is not finite or does not round)."""
         factor = self._factor
         steps = np.multiply(array, factor) if self.decimals >= 0 else np.divide(array, factor)
         np.rint(steps, out=steps)  # steps[i] = k: the value is k / factor (np.round's arithmetic)
@@ -358,11 +384,27 @@ class JsonFrameEncoder:
                 f"a weight is too large to round to {self.decimals} decimals "
                 f"(largest magnitude {float(np.abs(array).max())!r})"
             )
-        table, limit = self._table, self._steps
+        return steps, low, high
+
+    def _table_rows(self, array: np.ndarray) -> np.ndarray | None:
+        """Each weight's row in the table of texts; None if one is outside it."""
+        steps, low, high = self._steps(array)
+        limit = self._steps_limit
+        if not (-limit <= low and high <= limit):
+            return None
+        np.add(steps, limit, out=steps)
+        return steps.astype(np.int64)
+
+    def _value_texts(self, array: np.ndarray) -> np.ndarray | list[str]:
+        if array.size == 0:
+            return []
+        steps, low, high = self._steps(array)
+        table, limit = self._table, self._steps_limit
         if table is not None and -limit <= low and high <= limit:
             np.add(steps, limit, out=steps)
             return table[steps.astype(np.intp)]
         # Outside the table (or no table for these decimals): format one by one.
+        factor = self._factor
         rounded = (steps / factor if self.decimals >= 0 else steps * factor) + 0.0
         return [float.__repr__(v) for v in rounded.tolist()]
 
