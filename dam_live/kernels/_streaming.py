@@ -2,7 +2,10 @@
 
 Private: :mod:`dam_live.kernels.streaming` validates their arguments.
 Explicit signatures compile them when this module is imported (or load
-them from the on-disk cache), never during a frame. The argument
+them from the on-disk cache), never during a frame. The two evaluation
+kernels may fuse a multiply and an add (``fastmath={"contract"}``: 15 %
+faster, results within a rounding of the separate operations); no other
+fast-math liberty, since infinities mean "no window" and "no fade". The argument
 convention is in the docstring of :mod:`dam_live.kernels`.
 """
 
@@ -33,7 +36,7 @@ _STREAMS_SIGNATURE = (
 )
 
 
-@njit(_BLOCK_SIGNATURE, cache=True, error_model="numpy")
+@njit(_BLOCK_SIGNATURE, cache=True, error_model="numpy", fastmath={"contract"})
 def _evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_before, span_after, weight,
                     offset, power, cut, scale, truncation, epsilon, reach, normalised, shared_span, clamp, lead,
                     window, min_duration, duration_cap, plateau, hold, rest, out):
@@ -69,7 +72,7 @@ def _evaluate_block(times, cls, mu, dur, dspan, fade, fade_length, coef, span_be
         _finish(rest, numerator, denominator, epsilon, normalised, out[i])
 
 
-@njit(_STREAMS_SIGNATURE, cache=True, error_model="numpy")
+@njit(_STREAMS_SIGNATURE, cache=True, error_model="numpy", fastmath={"contract"})
 def _evaluate_streams(times, counts, cls, mu, dur, dspan, fade, fade_length, coef, span_before,
                       span_after, weight, offset, power, cut, scale, truncation, epsilon, reach, normalised,
                       shared_span, clamp, lead, window, min_duration, duration_cap, plateau, hold, rest, out):
