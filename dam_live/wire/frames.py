@@ -387,22 +387,24 @@ class JsonFrameEncoder:
         return steps, low, high
 
     def _table_rows(self, array: np.ndarray) -> np.ndarray | None:
-        """Each weight's row in the table of texts; None if one is outside it."""
+        """Each weight's row in the table of texts; None if there is no table
+        for these decimals or a weight is outside it."""
         steps, low, high = self._steps(array)
+        return self._rows(steps, low, high)
+
+    def _rows(self, steps: np.ndarray, low: float, high: float) -> np.ndarray | None:
         limit = self._steps_limit
-        if not (-limit <= low and high <= limit):
+        if self._table is None or not (-limit <= low and high <= limit):
             return None
-        np.add(steps, limit, out=steps)
-        return steps.astype(np.int64)
+        return (steps + limit).astype(np.intp)
 
     def _value_texts(self, array: np.ndarray) -> np.ndarray | list[str]:
         if array.size == 0:
             return []
         steps, low, high = self._steps(array)
-        table, limit = self._table, self._steps_limit
-        if table is not None and -limit <= low and high <= limit:
-            np.add(steps, limit, out=steps)
-            return table[steps.astype(np.intp)]
+        rows = self._rows(steps, low, high)
+        if rows is not None:
+            return self._table[rows]
         # Outside the table (or no table for these decimals): format one by one.
         factor = self._factor
         rounded = (steps / factor if self.decimals >= 0 else steps * factor) + 0.0
